@@ -1,0 +1,43 @@
+# The README's commands. `make train` and `make test` create .venv and install on first use;
+# afterwards they reinstall only when requirements.txt, setup.cfg or pyproject.toml change.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+# One BLAS/torch thread: small linear algebra on few cores is much faster that way.
+export OMP_NUM_THREADS ?= 1
+export OPENBLAS_NUM_THREADS ?= 1
+export MKL_NUM_THREADS ?= 1
+
+.PHONY: install train test test-slow lint bench clean
+
+install: $(STAMP)
+
+$(STAMP): requirements.txt setup.cfg pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements.txt
+	$(PY) -m pip install --quiet -e ".[mujoco,dev]"
+	$(PY) -m pip check
+	touch $(STAMP)
+
+# A short SAC run on the lecture's swing-up (about 4 minutes on 2 cores).
+train: $(STAMP)
+	$(PY) scripts/train.py --algo sac --env mbrl/PendulumSwingUp-v0 --total-timesteps 8000 \
+		--eval-freq 2000 --seed 0 --tensorboard-log runs --json-summary runs/last_summary.json
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m slow
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check mbrl_agents envs scripts tests
+	$(VENV)/bin/mypy mbrl_agents envs
+
+bench: $(STAMP)
+	$(PY) scripts/bench.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,27 @@
+"""Gymnasium envs of mbrl_agents, registered under the namespace ``mbrl/`` on import.
+
+| id | module | what |
+|---|---|---|
+| ``mbrl/PendulumSwingUp-v0`` | :mod:`envs.pendulum_swingup` | the lecture's pendulum swing-up |
+| ``mbrl/LinearQuadratic-v0`` | :mod:`envs.linear_quadratic` | x' = Ax + Bu + c, LQR-optimal |
+"""
+
+from __future__ import annotations
+
+from gymnasium.envs.registration import register, registry
+
+from envs.linear_quadratic import LinearQuadraticEnv
+from envs.pendulum_swingup import PendulumSwingUpEnv
+
+__all__ = ["ENV_IDS", "LinearQuadraticEnv", "PendulumSwingUpEnv"]
+
+_SPECS = {
+    "mbrl/PendulumSwingUp-v0": ("envs.pendulum_swingup:PendulumSwingUpEnv", 200),
+    "mbrl/LinearQuadratic-v0": ("envs.linear_quadratic:LinearQuadraticEnv", 100),
+}
+#: The ids this package registers.
+ENV_IDS: tuple[str, ...] = tuple(_SPECS)
+
+for _env_id, (_entry_point, _steps) in _SPECS.items():
+    if _env_id not in registry:  # importing twice (or reloading) must not warn
+        register(id=_env_id, entry_point=_entry_point, max_episode_steps=_steps)

@@ -1,0 +1,67 @@
+"""Helpers shared by the envs in this package: input validation and array conversion.
+
+Kept tiny on purpose: ``envs`` depends on nothing of ours, so what several envs need lives here.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+from typing import Any, TypeVar
+
+import numpy as np
+import torch
+from gymnasium import spaces
+
+#: An array the envs' pure functions accept: numpy (the env's own fast path) or torch (batched,
+#: differentiable, on any device, for planners and learned models). The result has the input's type.
+Array = TypeVar("Array", np.ndarray, torch.Tensor)
+
+_NUMPY_OPS = SimpleNamespace(
+    sin=np.sin, cos=np.cos, clip=np.clip, remainder=np.remainder, einsum=np.einsum,
+    stack=lambda xs: np.stack(xs, axis=-1),
+)
+_TORCH_OPS = SimpleNamespace(
+    sin=torch.sin, cos=torch.cos, clip=torch.clamp, remainder=torch.remainder, einsum=torch.einsum,
+    stack=lambda xs: torch.stack(xs, dim=-1),
+)
+
+
+def ops(x: np.ndarray | torch.Tensor) -> Any:
+    """The handful of array functions the envs' physics needs, for numpy or torch inputs.
+
+    One definition of each env's dynamics and reward serves both the env's ``step`` (numpy,
+    fast for a single state) and planners (torch, batched and differentiable).
+    """
+    return _TORCH_OPS if isinstance(x, torch.Tensor) else _NUMPY_OPS
+
+
+def validate_action(action: object, space: spaces.Space[Any]) -> np.ndarray:
+    """Checks an action against a Box action space and returns it as a float64 array.
+
+    A scalar is accepted for a one-dimensional action space. Values outside the bounds are *not*
+    an error (they are clipped by the env, as Gymnasium's classic-control envs do), but a wrong
+    shape or a non-finite entry is: either would otherwise turn silently into NaN states.
+
+    Args:
+        action: the action as given to ``step``, shape ``space.shape`` (or ``()`` when that is
+            ``(1,)``).
+        space: the env's action space.
+
+    Returns:
+        The action as a float64 array of shape ``space.shape``.
+
+    Raises:
+        ValueError: if the shape is wrong or an entry is NaN or infinite.
+    """
+    assert isinstance(space, spaces.Box), "validate_action is for Box action spaces"
+    try:
+        arr = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"action must be numeric with shape {space.shape}, got {action!r}") from err
+    if arr.shape == () and space.shape == (1,):
+        arr = arr.reshape(1)
+    if arr.shape != space.shape:
+        raise ValueError(f"action must have shape {space.shape}, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"action must be finite, got {arr.tolist()}")
+    return arr

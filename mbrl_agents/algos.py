@@ -1,0 +1,221 @@
+"""The registry of algorithms that ``scripts/train.py`` can run, and their tuned hyper-parameters.
+
+Adding an algorithm is one call, ``register_algo("name", Class)``, next to the class (or at the
+end of this module for SB3's own). Per-env hyper-parameters live in YAML files shipped with the
+package (``mbrl_agents/hyperparams/<algo>.yml``), keyed by env id, RL-Zoo style; ``default`` is
+the fallback entry for envs without one.
+
+YAML values are data, never code: ``policy_kwargs`` is a mapping (``activation_fn`` by name),
+``"lin_<x>"`` is a linear schedule from x to 0, lists become tuples (``train_freq: [1, episode]``).
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Mapping
+from dataclasses import dataclass
+from importlib import resources
+from typing import Any
+
+import numpy as np
+import yaml
+from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
+from torch import nn
+
+#: Hyper-parameter keys that are not constructor arguments but are understood by the trainer.
+SPECIAL_KEYS: frozenset[str] = frozenset({"n_timesteps", "n_envs", "noise_type", "noise_std"})
+
+_ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "relu": nn.ReLU,
+    "tanh": nn.Tanh,
+    "elu": nn.ELU,
+    "leaky_relu": nn.LeakyReLU,
+    "silu": nn.SiLU,
+    "gelu": nn.GELU,
+}
+
+
+class HyperparameterError(ValueError):
+    """A hyper-parameter name or value that the algorithm does not accept."""
+
+
+@dataclass(frozen=True)
+class AlgoSpec:
+    """One registered algorithm."""
+
+    name: str
+    """The CLI name (``--algo``)."""
+    cls: type[BaseAlgorithm]
+    """The algorithm class, SB3's constructor and ``learn`` API."""
+    hyperparams_file: str | None
+    """File name in ``mbrl_agents/hyperparams`` with the per-env defaults, or None for none."""
+
+    @property
+    def takes_policy(self) -> bool:
+        """Whether the constructor's first argument is SB3's ``policy`` (model-free agents)."""
+        return "policy" in inspect.signature(self.cls.__init__).parameters
+
+    def constructor_keys(self) -> frozenset[str]:
+        """Keyword arguments the constructor accepts (those a hyper-parameter may set)."""
+        params = inspect.signature(self.cls.__init__).parameters
+        return frozenset(
+            k
+            for k, p in params.items()
+            if k != "self" and not k.startswith("_") and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+        )
+
+
+ALGOS: dict[str, AlgoSpec] = {}
+
+
+def register_algo(name: str, cls: type[BaseAlgorithm], hyperparams_file: str | None = None) -> None:
+    """Registers an algorithm under a CLI name.
+
+    Args:
+        name: the ``--algo`` value, lower case.
+        cls: the algorithm class.
+        hyperparams_file: a YAML file in ``mbrl_agents/hyperparams`` keyed by env id.
+
+    Raises:
+        ValueError: if the name is taken by another class.
+    """
+    existing = ALGOS.get(name)
+    if existing is not None and existing.cls is not cls:
+        raise ValueError(f"algorithm name {name!r} is already registered for {existing.cls.__name__}")
+    ALGOS[name] = AlgoSpec(name=name, cls=cls, hyperparams_file=hyperparams_file)
+
+
+def get_algo(name: str) -> AlgoSpec:
+    """Looks an algorithm up by CLI name.
+
+    Raises:
+        KeyError: with the list of valid names.
+    """
+    try:
+        return ALGOS[name]
+    except KeyError:
+        raise KeyError(f"unknown algo {name!r}; choose from: {', '.join(sorted(ALGOS))}") from None
+
+
+def default_hyperparams(spec: AlgoSpec, env_id: str) -> dict[str, Any]:
+    """The shipped hyper-parameters of an algorithm for an env (``default`` entry as fallback).
+
+    Args:
+        spec: the algorithm.
+        env_id: a Gymnasium id.
+
+    Returns:
+        A fresh dict of raw (YAML) values.
+    """
+    if spec.hyperparams_file is None:
+        return {}
+    text = resources.files("mbrl_agents.hyperparams").joinpath(spec.hyperparams_file).read_text()
+    table = yaml.safe_load(text) or {}
+    entry = table.get(env_id, table.get("default", {})) or {}
+    return dict(entry)
+
+
+def _schedule(value: Any) -> Any:
+    if isinstance(value, str) and value.startswith("lin_"):
+        start = float(value[len("lin_") :])
+
+        def linear(progress_remaining: float) -> float:
+            return progress_remaining * start
+
+        return linear
+    return value
+
+
+def _policy_kwargs(raw: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(raw)
+    act = out.get("activation_fn")
+    if isinstance(act, str):
+        key = act.lower().removeprefix("nn.")
+        if key not in _ACTIVATIONS:
+            raise HyperparameterError(
+                f"unknown activation_fn {act!r}; choose from: {', '.join(_ACTIVATIONS)}"
+            )
+        out["activation_fn"] = _ACTIVATIONS[key]
+    return out
+
+
+def _action_noise(noise_type: str, noise_std: float, n_actions: int) -> Any:
+    mean, sigma = np.zeros(n_actions), float(noise_std) * np.ones(n_actions)
+    if noise_type == "normal":
+        return NormalActionNoise(mean=mean, sigma=sigma)
+    if noise_type == "ornstein-uhlenbeck":
+        return OrnsteinUhlenbeckActionNoise(mean=mean, sigma=sigma)
+    raise HyperparameterError(f"unknown noise_type {noise_type!r}; choose from: normal, ornstein-uhlenbeck")
+
+
+def resolve_hyperparams(
+    spec: AlgoSpec, raw: Mapping[str, Any], n_actions: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Splits raw hyper-parameters into constructor kwargs and trainer settings, and checks them.
+
+    Args:
+        spec: the algorithm.
+        raw: YAML defaults merged with CLI overrides.
+        n_actions: the action dimension (for action noise).
+
+    Returns:
+        ``(kwargs, special)``: constructor keyword arguments with schedules, noise objects and
+        activations built, and the trainer's own keys (``n_timesteps``, ``n_envs``).
+
+    Raises:
+        HyperparameterError: for a key the algorithm does not take, or a bad value.
+    """
+    valid = spec.constructor_keys() | SPECIAL_KEYS
+    unknown = sorted(set(raw) - valid)
+    if unknown:
+        raise HyperparameterError(
+            f"{spec.name} has no hyper-parameter {', '.join(map(repr, unknown))}; "
+            f"valid: {', '.join(sorted(valid - {'env', 'seed', 'tensorboard_log', 'verbose', 'device'}))}"
+        )
+    special = {k: raw[k] for k in SPECIAL_KEYS if k in raw}
+    kwargs: dict[str, Any] = {}
+    for key, value in raw.items():
+        if key in SPECIAL_KEYS:
+            continue
+        if key == "policy_kwargs":
+            if not isinstance(value, Mapping):
+                raise HyperparameterError(f"policy_kwargs must be a mapping, got {value!r}")
+            value = _policy_kwargs(value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        else:
+            value = _schedule(value)
+        kwargs[key] = value
+    if "noise_type" in special:
+        kwargs["action_noise"] = _action_noise(
+            str(special.pop("noise_type")), float(special.pop("noise_std", 0.1)), n_actions
+        )
+    elif "noise_std" in special:
+        raise HyperparameterError("noise_std needs noise_type (normal or ornstein-uhlenbeck)")
+    return kwargs, special
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """Parses ``key=value`` strings; values are read as YAML (numbers, lists, mappings, strings).
+
+    Raises:
+        HyperparameterError: for an item without ``=`` or with a value that is not valid YAML.
+    """
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise HyperparameterError(f"expected key=value, got {pair!r}")
+        try:
+            out[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError as err:
+            raise HyperparameterError(f"cannot parse value of {key!r}: {value!r}") from err
+    return out
+
+
+
+register_algo("sac", SAC, "sac.yml")
+register_algo("td3", TD3, "td3.yml")
+register_algo("ppo", PPO, "ppo.yml")

@@ -1,0 +1,159 @@
+"""Reading JSON run summaries and turning them into tables and plots (used by scripts/compare.py).
+
+A summary is what :func:`mbrl_agents.training.train` writes: ``{"algo", "env", "seed",
+"total_timesteps", "wall_time_s", "eval": [{"timesteps", "return_mean", "return_std"}, ...],
+"final_return_mean", "final_return_std"}``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REQUIRED_KEYS = (
+    "algo", "env", "seed", "total_timesteps", "wall_time_s", "eval", "final_return_mean",
+    "final_return_std",
+)
+
+
+def load_summaries(folder: str | Path) -> list[dict[str, Any]]:
+    """Loads every ``*.json`` summary in a folder (sorted by algo, env, seed).
+
+    Raises:
+        ValueError: naming the file, if a summary lacks a required key.
+    """
+    out = []
+    for path in sorted(Path(folder).glob("*.json")):
+        data = json.loads(path.read_text())
+        missing = [k for k in REQUIRED_KEYS if k not in data]
+        if missing:
+            raise ValueError(f"{path}: not a run summary, missing {missing}")
+        out.append(data)
+    return sorted(out, key=lambda d: (d["algo"], d["env"], d["seed"]))
+
+
+def first_crossing(summary: Mapping[str, Any], threshold: float) -> int | None:
+    """The first evaluated step whose mean return is >= threshold, or None if none is."""
+    for record in summary["eval"]:
+        if record["return_mean"] >= threshold:
+            return int(record["timesteps"])
+    return None
+
+
+def group(summaries: Iterable[Mapping[str, Any]]) -> dict[tuple[str, str], list[Mapping[str, Any]]]:
+    """Groups summaries by ``(algo, env)``."""
+    out: dict[tuple[str, str], list[Mapping[str, Any]]] = defaultdict(list)
+    for s in summaries:
+        out[(s["algo"], s["env"])].append(s)
+    return dict(out)
+
+
+def _fmt_steps(steps: Sequence[int | None]) -> str:
+    return ", ".join("never" if s is None else f"{s:,}" for s in steps)
+
+
+def markdown_table(
+    summaries: Sequence[Mapping[str, Any]], thresholds: Mapping[str, float] | None = None
+) -> str:
+    """A Markdown table: one row per (algo, env) with final returns over seeds and threshold steps.
+
+    Args:
+        summaries: run summaries.
+        thresholds: env id -> return threshold; adds the first step each seed reached it.
+
+    Returns:
+        The table as Markdown text (ends with a newline).
+    """
+    thresholds = dict(thresholds or {})
+    lines = [
+        "| algo | env | seeds | steps | final return, median (min … max) | "
+        "first step ≥ threshold, per seed | wall time / run |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (algo, env), runs in sorted(group(summaries).items()):
+        finals = np.array([r["final_return_mean"] for r in runs])
+        steps = sorted({int(r["total_timesteps"]) for r in runs})
+        thr = thresholds.get(env)
+        crossing = (
+            f"{thr:g}: " + _fmt_steps([first_crossing(r, thr) for r in runs]) if thr is not None else "–"
+        )
+        wall = np.median([r["wall_time_s"] for r in runs])
+        lines.append(
+            f"| {algo} | `{env}` | {', '.join(str(r['seed']) for r in runs)} | "
+            f"{', '.join(f'{s:,}' for s in steps)} | {np.median(finals):.1f} ({finals.min():.1f} … "
+            f"{finals.max():.1f}) | {crossing} | {wall:.0f} s |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def csv_rows(
+    summaries: Sequence[Mapping[str, Any]], thresholds: Mapping[str, float] | None = None
+) -> list[dict[str, Any]]:
+    """One flat row per run, for CSV: algo, env, seed, steps, final return, threshold step."""
+    thresholds = dict(thresholds or {})
+    rows = []
+    for s in summaries:
+        thr = thresholds.get(s["env"])
+        rows.append({
+            "algo": s["algo"], "env": s["env"], "seed": s["seed"],
+            "total_timesteps": s["total_timesteps"], "wall_time_s": s["wall_time_s"],
+            "final_return_mean": s["final_return_mean"], "final_return_std": s["final_return_std"],
+            "threshold": "" if thr is None else thr,
+            "first_step_at_threshold": "" if thr is None else (first_crossing(s, thr) or ""),
+        })
+    return rows
+
+
+def plot_curves(
+    summaries: Sequence[Mapping[str, Any]], path: str | Path,
+    thresholds: Mapping[str, float] | None = None,
+) -> None:
+    """Eval return vs env steps, one panel per env, median and min-max band over seeds per algo."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    thresholds = dict(thresholds or {})
+    grouped = group(summaries)
+    env_ids = sorted({env for _, env in grouped})
+    fig, axes = plt.subplots(1, len(env_ids), figsize=(5.5 * len(env_ids), 4), squeeze=False)
+    for ax, env in zip(axes[0], env_ids):
+        for (algo, e), runs in sorted(grouped.items()):
+            if e != env:
+                continue
+            common = sorted(set.intersection(*[{r["timesteps"] for r in s["eval"]} for s in runs]))
+            curves = np.array([[next(r["return_mean"] for r in s["eval"] if r["timesteps"] == t)
+                                for t in common] for s in runs])
+            line, = ax.plot(common, np.median(curves, axis=0), label=f"{algo} ({len(runs)} seeds)")
+            ax.fill_between(common, curves.min(axis=0), curves.max(axis=0), alpha=0.2,
+                            color=line.get_color())
+        if env in thresholds:
+            ax.axhline(thresholds[env], color="gray", ls="--", lw=1, label=f"threshold {thresholds[env]:g}")
+        ax.set_title(env)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("eval return (deterministic)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def replace_between_markers(text: str, name: str, body: str) -> str:
+    """Replaces what stands between ``<!-- name:start -->`` and ``<!-- name:end -->``.
+
+    Raises:
+        ValueError: if the markers are missing.
+    """
+    start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+    i, j = text.find(start), text.find(end)
+    if i < 0 or j < i:
+        raise ValueError(f"markers {start} ... {end} not found")
+    return text[: i + len(start)] + "\n" + body + text[j:]

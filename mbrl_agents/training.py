@@ -1,0 +1,386 @@
+"""Training runs behind ``scripts/train.py``: build env + algorithm, learn, evaluate, summarise.
+
+The run's outputs: TensorBoard events under ``<tensorboard_log>/<algo>_<env>_s<seed>_<k>/`` with
+SB3's keys (``rollout/ep_rew_mean``, ``eval/mean_reward``, ``time/fps``, ...), the resolved
+configuration as ``config.yml`` in the same folder, SB3's ``evaluations.npz`` there too, the saved
+model at ``save_path`` and the JSON summary at ``json_summary``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import difflib
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+import yaml
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import VecEnv
+
+import mbrl_agents  # noqa: F401  - registers the mbrl/ envs
+from mbrl_agents.algos import (
+    ALGOS,
+    AlgoSpec,
+    HyperparameterError,
+    default_hyperparams,
+    get_algo,
+    parse_overrides,
+    resolve_hyperparams,
+)
+
+#: Budget when neither ``--total-timesteps`` nor the YAML's ``n_timesteps`` says one.
+FALLBACK_TIMESTEPS = 10_000
+#: Offset between the training and the evaluation env's seeds, so they never share episodes.
+EVAL_SEED_OFFSET = 10_000
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything one training run needs; the CLI maps its flags onto this."""
+
+    algo: str
+    """Registered algorithm name (``sac``, ``td3``, ``ppo``, ...)."""
+    env: str
+    """Gymnasium env id, ours (``mbrl/...``) or any registered one."""
+    total_timesteps: int | None = None
+    """Env steps to train; None takes the YAML's ``n_timesteps`` (else 10,000); 0 only evaluates."""
+    seed: int = 0
+    """Seed of the algorithm, the training envs and (offset by 10,000) the evaluation env."""
+    n_envs: int | None = None
+    """Parallel training envs (DummyVecEnv); None takes the YAML's ``n_envs`` (else 1)."""
+    tensorboard_log: str | None = "runs"
+    """Folder for TensorBoard runs and the resolved config; None disables both."""
+    eval_freq: int = 2_000
+    """Evaluate every this many env steps (summed over training envs); 0 only at the end."""
+    eval_episodes: int = 5
+    """Episodes per evaluation (deterministic policy, separate env)."""
+    hyperparams: Mapping[str, Any] = field(default_factory=dict)
+    """Overrides of the shipped per-env hyper-parameters (raw YAML values)."""
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    """Keyword arguments for ``gym.make`` of both training and evaluation envs."""
+    progress_bar: bool = False
+    """Show SB3's progress bar (tqdm + rich)."""
+    save_path: str | None = None
+    """Where to save the trained model (SB3 zip), or None."""
+    json_summary: str | None = None
+    """Where to write the JSON summary, or None."""
+    verbose: int = 1
+    """0 quiet, 1 evaluation lines and the summary, 2 also SB3's training tables."""
+    device: str = "auto"
+    """Torch device for the algorithm (``auto`` picks CUDA when present)."""
+
+    def __post_init__(self) -> None:
+        if self.total_timesteps is not None and self.total_timesteps < 0:
+            raise ValueError(f"total_timesteps must be >= 0, got {self.total_timesteps}")
+        if self.n_envs is not None and self.n_envs < 1:
+            raise ValueError(f"n_envs must be >= 1, got {self.n_envs}")
+        if self.eval_freq < 0:
+            raise ValueError(f"eval_freq must be >= 0, got {self.eval_freq}")
+        if self.eval_episodes < 1:
+            raise ValueError(f"eval_episodes must be >= 1, got {self.eval_episodes}")
+
+
+class ConfigError(ValueError):
+    """A configuration the trainer cannot run (unknown algo or env, bad hyper-parameter)."""
+
+
+def check_env_id(env_id: str) -> None:
+    """Raises ConfigError, with close matches, unless ``env_id`` is registered with Gymnasium."""
+    if env_id in gym.registry:
+        return
+    close = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.6)
+    hint = f"; did you mean {', '.join(close)}?" if close else ""
+    raise ConfigError(f"unknown env id {env_id!r}{hint}")
+
+
+def _run_name(config: TrainConfig) -> str:
+    return f"{config.algo}_{config.env.replace('/', '-')}_s{config.seed}"
+
+
+class _SaveConfigCallback(BaseCallback):
+    """Writes the resolved configuration into the run's log folder when training starts."""
+
+    def __init__(self, resolved: Mapping[str, Any]) -> None:
+        super().__init__()
+        self.resolved = dict(resolved)
+        self.run_dir: str | None = None
+
+    def _on_training_start(self) -> None:
+        self.run_dir = self.logger.get_dir()
+        if self.run_dir:
+            with open(os.path.join(self.run_dir, "config.yml"), "w") as fh:
+                yaml.safe_dump(self.resolved, fh, sort_keys=False)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+@dataclass
+class PreparedRun:
+    """A built algorithm with its envs and resolved settings, ready to learn."""
+
+    config: TrainConfig
+    spec: AlgoSpec
+    model: BaseAlgorithm
+    eval_env: VecEnv
+    total_timesteps: int
+    n_envs: int
+    resolved: dict[str, Any]
+
+
+def prepare(config: TrainConfig) -> PreparedRun:
+    """Resolves hyper-parameters and builds the algorithm and its envs.
+
+    Raises:
+        ConfigError: for an unknown algo or env id or a bad hyper-parameter.
+    """
+    try:
+        spec = get_algo(config.algo)
+    except KeyError as err:
+        raise ConfigError(str(err.args[0])) from None
+    check_env_id(config.env)
+    raw = {**default_hyperparams(spec, config.env), **dict(config.hyperparams)}
+    probe = gym.make(config.env, **dict(config.env_kwargs))
+    if not isinstance(probe.action_space, gym.spaces.Box):
+        probe.close()
+        raise ConfigError(f"{config.env} has a {type(probe.action_space).__name__} action space; "
+                          "the registered agents need a continuous Box")
+    n_actions = int(np.prod(probe.action_space.shape))
+    probe.close()
+    try:
+        kwargs, special = resolve_hyperparams(spec, raw, n_actions)
+    except HyperparameterError as err:
+        raise ConfigError(str(err)) from None
+    n_envs = config.n_envs or int(special.get("n_envs", 1))
+    total = config.total_timesteps
+    if total is None:
+        total = int(float(special.get("n_timesteps", FALLBACK_TIMESTEPS)))
+    env_kwargs = dict(config.env_kwargs)
+    env = make_vec_env(config.env, n_envs=n_envs, seed=config.seed, env_kwargs=env_kwargs)
+    eval_env = make_vec_env(config.env, n_envs=1, seed=config.seed + EVAL_SEED_OFFSET,
+                            env_kwargs=env_kwargs)
+    common: dict[str, Any] = dict(
+        seed=config.seed,
+        verbose=max(config.verbose - 1, 0),
+        device=config.device,
+        tensorboard_log=config.tensorboard_log,
+    )
+    if spec.takes_policy:
+        policy = kwargs.pop("policy", "MlpPolicy")
+        model = spec.cls(policy, env, **common, **kwargs)
+    else:
+        # model-based agents take the env first (no SB3 policy argument)
+        model = spec.cls(env, **common, **kwargs)  # type: ignore[arg-type]
+    resolved = {
+        **{k: v for k, v in dataclasses.asdict(config).items()},
+        "total_timesteps": total,
+        "n_envs": n_envs,
+        "resolved_hyperparams": raw,
+        "versions": _versions(),
+    }
+    return PreparedRun(config, spec, model, eval_env, total, n_envs, _plain(resolved))
+
+
+def _plain(obj: Any) -> Any:
+    """Makes a structure YAML/JSON-safe (tuples to lists, mappings to dicts)."""
+    if isinstance(obj, Mapping):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    return obj
+
+
+def _versions() -> dict[str, str]:
+    import stable_baselines3
+
+    return {
+        "mbrl_agents": mbrl_agents.__version__,
+        "torch": str(torch.__version__),
+        "gymnasium": str(gym.__version__),
+        "stable_baselines3": str(stable_baselines3.__version__),
+        "python": sys.version.split()[0],
+    }
+
+
+def _evaluate(model: BaseAlgorithm, env: VecEnv, episodes: int) -> list[float]:
+    rewards, _ = evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True,
+                                 return_episode_rewards=True)
+    return [float(r) for r in rewards]  # type: ignore[union-attr]
+
+
+def train(config: TrainConfig) -> dict[str, Any]:
+    """Runs one training job and returns its summary.
+
+    Returns:
+        ``{"algo", "env", "seed", "total_timesteps", "wall_time_s", "eval": [{"timesteps",
+        "return_mean", "return_std"}, ...], "final_return_mean", "final_return_std"}``; also
+        written to ``config.json_summary`` when set.
+
+    Raises:
+        ConfigError: for an unknown algo or env id or a bad hyper-parameter.
+    """
+    start = time.perf_counter()
+    run = prepare(config)
+    model = run.model
+    with tempfile.TemporaryDirectory() as scratch:
+        save_cfg = _SaveConfigCallback(run.resolved)
+        eval_cb = EvalCallback(
+            run.eval_env,
+            n_eval_episodes=config.eval_episodes,
+            eval_freq=max(config.eval_freq // run.n_envs, 1) if config.eval_freq else 0,
+            log_path=scratch,
+            deterministic=True,
+            verbose=0,
+            warn=False,
+            callback_after_eval=_PrintEval(config.verbose),
+        )
+        if run.total_timesteps > 0:
+            model.learn(
+                total_timesteps=run.total_timesteps,
+                callback=CallbackList([save_cfg, eval_cb]),
+                tb_log_name=_run_name(config),
+                progress_bar=config.progress_bar,
+            )
+        records = [
+            {"timesteps": int(t), "return_mean": float(np.mean(r)), "return_std": float(np.std(r))}
+            for t, r in zip(eval_cb.evaluations_timesteps, eval_cb.evaluations_results)
+        ]
+        if not records or records[-1]["timesteps"] != model.num_timesteps:
+            rewards = _evaluate(model, run.eval_env, config.eval_episodes)
+            records.append({"timesteps": int(model.num_timesteps),
+                            "return_mean": float(np.mean(rewards)),
+                            "return_std": float(np.std(rewards))})
+            if run.total_timesteps > 0:
+                model.logger.record("eval/mean_reward", records[-1]["return_mean"])
+                model.logger.dump(model.num_timesteps)
+            _print_eval(config.verbose, records[-1])
+    run_dir = save_cfg.run_dir
+    if config.save_path:
+        model.save(config.save_path)
+        _write_yaml(Path(config.save_path).with_suffix(".config.yml"), run.resolved)
+    model.get_env().close()  # type: ignore[union-attr]
+    run.eval_env.close()
+    summary = {
+        "algo": config.algo,
+        "env": config.env,
+        "seed": config.seed,
+        "total_timesteps": int(run.total_timesteps),
+        "wall_time_s": round(time.perf_counter() - start, 3),
+        "eval": records,
+        "final_return_mean": records[-1]["return_mean"],
+        "final_return_std": records[-1]["return_std"],
+    }
+    if config.json_summary:
+        path = Path(config.json_summary)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(summary, indent=2) + "\n")
+    if config.verbose:
+        print(f"final return {summary['final_return_mean']:.1f} +/- {summary['final_return_std']:.1f}"
+              f" after {model.num_timesteps} steps, {summary['wall_time_s']:.0f} s")
+        if run_dir:
+            print(f"TensorBoard logs: {run_dir}  (view: tensorboard --logdir {config.tensorboard_log})")
+    return summary
+
+
+def _write_yaml(path: Path, data: Mapping[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(dict(data), sort_keys=False))
+
+
+def _print_eval(verbose: int, record: Mapping[str, Any]) -> None:
+    if verbose:
+        print(f"eval @ {record['timesteps']:>7d} steps: return {record['return_mean']:9.1f}"
+              f" +/- {record['return_std']:.1f}", flush=True)
+
+
+class _PrintEval(BaseCallback):
+    """Prints each evaluation of its parent EvalCallback (which sets ``parent``) as one line."""
+
+    def _on_step(self) -> bool:
+        assert isinstance(self.parent, EvalCallback)
+        r = self.parent.evaluations_results[-1]
+        _print_eval(self.verbose, {"timesteps": self.parent.evaluations_timesteps[-1],
+                                   "return_mean": float(np.mean(r)), "return_std": float(np.std(r))})
+        return True
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The CLI of ``scripts/train.py``."""
+    p = argparse.ArgumentParser(
+        prog="train.py",
+        description="Train an agent on a Gymnasium env with TensorBoard logs and a JSON summary.",
+    )
+    p.add_argument("--algo", default="sac", help=f"algorithm: {', '.join(sorted(ALGOS))}")
+    p.add_argument("--env", default="mbrl/PendulumSwingUp-v0", help="Gymnasium env id")
+    p.add_argument("--total-timesteps", type=int, default=None,
+                   help="env steps (default: the tuned n_timesteps); 0 only evaluates")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-envs", type=int, default=None, help="parallel training envs")
+    p.add_argument("--tensorboard-log", default="runs", help="TensorBoard folder ('' disables)")
+    p.add_argument("--eval-freq", type=int, default=2_000, help="evaluate every N env steps (0: at the end)")
+    p.add_argument("--eval-episodes", type=int, default=5)
+    p.add_argument("--hyperparams", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="override tuned hyper-parameters (values read as YAML)")
+    p.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="keyword arguments for gym.make (values read as YAML)")
+    p.add_argument("--progress-bar", action="store_true")
+    p.add_argument("--save-path", default=None, help="save the trained model here (SB3 zip)")
+    p.add_argument("--json-summary", default=None, metavar="PATH", help="write the JSON summary here")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads (default 1: fastest for small nets on few cores; "
+                   "0 keeps torch's)")
+    p.add_argument("--verbose", type=int, default=1)
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """Maps parsed CLI flags onto a TrainConfig.
+
+    Raises:
+        ConfigError: for malformed ``key=value`` items or out-of-range numbers.
+    """
+    try:
+        hyper = parse_overrides(args.hyperparams)
+        env_kwargs = parse_overrides(args.env_kwargs)
+        return TrainConfig(
+            algo=args.algo, env=args.env, total_timesteps=args.total_timesteps, seed=args.seed,
+            n_envs=args.n_envs, tensorboard_log=args.tensorboard_log or None,
+            eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, hyperparams=hyper,
+            env_kwargs=env_kwargs, progress_bar=args.progress_bar, save_path=args.save_path,
+            json_summary=args.json_summary, verbose=args.verbose, device=args.device,
+        )
+    except ValueError as err:  # HyperparameterError is a ValueError too
+        raise ConfigError(str(err)) from None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``scripts/train.py``; returns the exit code (2 for a bad configuration)."""
+    args = build_parser().parse_args(argv)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    try:
+        config = config_from_args(args)
+        train(config)
+    except ConfigError as err:
+        print(f"train.py: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+

@@ -1,0 +1,57 @@
+"""The results tooling behind scripts/compare.py: threshold crossings, tables, README markers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from mbrl_agents.results import (
+    csv_rows,
+    first_crossing,
+    load_summaries,
+    markdown_table,
+    plot_curves,
+    replace_between_markers,
+)
+
+
+def _summary(algo: str, env: str, seed: int, curve: list[float]) -> dict:
+    evals = [{"timesteps": 100 * (i + 1), "return_mean": r, "return_std": 1.0} for i, r in enumerate(curve)]
+    return {"algo": algo, "env": env, "seed": seed, "total_timesteps": 100 * len(curve), "wall_time_s": 3.0,
+            "eval": evals, "final_return_mean": curve[-1], "final_return_std": 1.0}
+
+
+def test_first_crossing() -> None:
+    s = _summary("sac", "Pendulum-v1", 0, [-900.0, -300.0, -150.0, -250.0, -120.0])
+    assert first_crossing(s, -200.0) == 300
+    assert first_crossing(s, -100.0) is None
+
+
+def test_table_csv_and_plot(tmp_path: Path) -> None:
+    runs = [_summary("sac", "Pendulum-v1", s, [-1000.0, -500.0 + 200 * s, -180.0]) for s in range(3)]
+    for r in runs:
+        (tmp_path / f"sac_s{r['seed']}.json").write_text(json.dumps(r))
+    loaded = load_summaries(tmp_path)
+    assert [r["seed"] for r in loaded] == [0, 1, 2]
+    table = markdown_table(loaded, {"Pendulum-v1": -200.0})
+    assert "| sac | `Pendulum-v1` | 0, 1, 2 | 300 | -180.0 (-180.0 … -180.0) | -200: 300, 300, 200 |" in table
+    rows = csv_rows(loaded, {"Pendulum-v1": -200.0})
+    assert [r["first_step_at_threshold"] for r in rows] == [300, 300, 200]
+    plot_curves(loaded, tmp_path / "curves.png", {"Pendulum-v1": -200.0})
+    assert (tmp_path / "curves.png").stat().st_size > 1000
+
+
+def test_load_rejects_non_summaries(tmp_path: Path) -> None:
+    (tmp_path / "x.json").write_text(json.dumps({"algo": "sac"}))
+    with pytest.raises(ValueError, match="x.json: not a run summary"):
+        load_summaries(tmp_path)
+
+
+def test_replace_between_markers() -> None:
+    text = "a\n<!-- results:b:start -->\nold\n<!-- results:b:end -->\nz\n"
+    assert replace_between_markers(text, "results:b", "new\n") == (
+        "a\n<!-- results:b:start -->\nnew\n<!-- results:b:end -->\nz\n")
+    with pytest.raises(ValueError, match="not found"):
+        replace_between_markers("nothing", "results:b", "x")

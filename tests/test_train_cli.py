@@ -1,0 +1,146 @@
+"""scripts/train.py: a smoke run per algorithm (in a subprocess), the JSON summary, clear errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from mbrl_agents.algos import ALGOS, HyperparameterError, get_algo, parse_overrides, resolve_hyperparams
+from mbrl_agents.training import TrainConfig, main, train
+
+ROOT = Path(__file__).resolve().parent.parent
+TRAIN = ROOT / "scripts" / "train.py"
+SUMMARY_KEYS = {"algo", "env", "seed", "total_timesteps", "wall_time_s", "eval", "final_return_mean",
+                "final_return_std"}
+#: Tiny budgets: enough for every algorithm to update its networks at least once.
+SMOKE = {
+    "sac": ["--total-timesteps", "200", "--hyperparams", "learning_starts=100", "batch_size=32"],
+    "td3": ["--total-timesteps", "200", "--hyperparams", "learning_starts=100", "batch_size=32"],
+    "ppo": ["--total-timesteps", "128", "--n-envs", "1", "--hyperparams", "n_steps=64", "batch_size=32",
+            "n_epochs=1"],
+}
+
+
+def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, str(TRAIN), *args], cwd=cwd, capture_output=True, text=True,
+                          env=env, timeout=300)
+
+
+def test_every_registered_algo_has_a_smoke_budget() -> None:
+    assert {"sac", "td3", "ppo"} <= set(ALGOS)
+    assert set(SMOKE) <= set(ALGOS)
+
+
+@pytest.mark.parametrize("algo", sorted(SMOKE))
+def test_smoke_run_writes_summary_and_tensorboard(algo: str, tmp_path: Path) -> None:
+    summary_path = tmp_path / "summary.json"
+    proc = _run(["--algo", algo, "--env", "mbrl/PendulumSwingUp-v0", "--seed", "1", "--eval-freq", "100",
+                 "--eval-episodes", "1", "--tensorboard-log", str(tmp_path / "tb"), "--json-summary",
+                 str(summary_path), "--save-path", str(tmp_path / "model"), *SMOKE[algo]], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(summary_path.read_text())
+    assert set(summary) == SUMMARY_KEYS
+    assert (summary["algo"], summary["env"], summary["seed"]) == (algo, "mbrl/PendulumSwingUp-v0", 1)
+    budget = int(SMOKE[algo][1])
+    assert summary["total_timesteps"] == budget
+    assert summary["eval"], "no evaluation recorded"
+    steps = [e["timesteps"] for e in summary["eval"]]
+    assert steps == sorted(steps) and steps[-1] >= budget
+    for record in summary["eval"]:
+        assert set(record) == {"timesteps", "return_mean", "return_std"}
+        assert -10_000 < record["return_mean"] <= 0  # 200 steps of a reward in [-(pi^2+...), 0]
+    assert summary["final_return_mean"] == summary["eval"][-1]["return_mean"]
+    runs = list((tmp_path / "tb").iterdir())
+    assert len(runs) == 1 and runs[0].name.startswith(f"{algo}_mbrl-PendulumSwingUp-v0_s1")
+    assert any(p.name.startswith("events.out.tfevents") for p in runs[0].iterdir())
+    config = yaml.safe_load((runs[0] / "config.yml").read_text())
+    assert config["algo"] == algo and config["total_timesteps"] == budget
+    assert (tmp_path / "model.zip").exists()
+    assert "eval @" in proc.stdout and "TensorBoard" in proc.stdout
+
+
+def test_eval_lands_in_tensorboard(tmp_path: Path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    summary = train(TrainConfig(algo="sac", env="Pendulum-v1", total_timesteps=150, eval_freq=100,
+                                eval_episodes=1, tensorboard_log=str(tmp_path), verbose=0,
+                                hyperparams={"learning_starts": 50, "batch_size": 16}))
+    (run,) = list(tmp_path.iterdir())
+    acc = EventAccumulator(str(run))
+    acc.Reload()
+    events = acc.Scalars("eval/mean_reward")
+    assert [e.step for e in events] == [e["timesteps"] for e in summary["eval"]]
+    assert [e.value for e in events] == pytest.approx([e["return_mean"] for e in summary["eval"]], rel=1e-5)
+
+
+def test_zero_timesteps_only_evaluates(tmp_path: Path) -> None:
+    summary = train(TrainConfig(algo="sac", env="mbrl/PendulumSwingUp-v0", total_timesteps=0,
+                                eval_episodes=2, tensorboard_log=None, verbose=0))
+    assert summary["total_timesteps"] == 0
+    assert [e["timesteps"] for e in summary["eval"]] == [0]
+
+
+def test_same_seed_same_result() -> None:
+    cfg = TrainConfig(algo="sac", env="mbrl/PendulumSwingUp-v0", total_timesteps=120, eval_freq=0,
+                      eval_episodes=1, tensorboard_log=None, verbose=0,
+                      hyperparams={"learning_starts": 60, "batch_size": 16}, seed=5)
+    assert train(cfg)["eval"] == train(cfg)["eval"]
+
+
+def test_bad_config_is_one_line_and_exit_code_2(tmp_path: Path) -> None:
+    proc = _run(["--algo", "nope"], tmp_path)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
+    assert "unknown algo 'nope'" in proc.stderr and "sac" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--env", "Pendulum-v9"], "unknown env id 'Pendulum-v9'; did you mean"),
+        (["--env", "NoSuchEnv-v0"], "unknown env id 'NoSuchEnv-v0'"),
+        (["--hyperparams", "lerning_rate=0.1"], "no hyper-parameter 'lerning_rate'"),
+        (["--hyperparams", "learning_rate"], "expected key=value"),
+        (["--hyperparams", "noise_type=pink"], "unknown noise_type"),
+        (["--env", "CartPole-v1"], "Discrete action space"),
+        (["--total-timesteps", "-5"], "total_timesteps must be >= 0"),
+    ],
+)
+def test_bad_config_in_process(argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--algo", "td3", *argv, "--tensorboard-log", ""]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and err.count("\n") == 1
+
+
+def test_hyperparams_are_data_not_code() -> None:
+    spec = get_algo("td3")
+    raw = parse_overrides(["policy_kwargs={net_arch: [8, 8], activation_fn: tanh}", "train_freq=[1, episode]",
+                           "learning_rate=lin_1e-3", "noise_type=normal", "noise_std=0.2"])
+    kwargs, special = resolve_hyperparams(spec, raw, n_actions=2)
+    assert kwargs["policy_kwargs"]["net_arch"] == [8, 8]
+    assert kwargs["policy_kwargs"]["activation_fn"].__name__ == "Tanh"
+    assert kwargs["train_freq"] == (1, "episode")
+    assert kwargs["learning_rate"](0.5) == pytest.approx(5e-4)
+    assert kwargs["action_noise"]._sigma.tolist() == [0.2, 0.2]
+    assert special == {}
+    with pytest.raises(HyperparameterError, match="activation_fn"):
+        resolve_hyperparams(spec, {"policy_kwargs": {"activation_fn": "__import__('os')"}}, 1)
+
+
+def test_shipped_hyperparams_are_rl_zoo_values() -> None:
+    from mbrl_agents.algos import default_hyperparams
+
+    assert default_hyperparams(get_algo("sac"), "Pendulum-v1") == {
+        "n_timesteps": 20000, "policy": "MlpPolicy", "learning_rate": 1e-3}
+    td3 = default_hyperparams(get_algo("td3"), "mbrl/PendulumSwingUp-v0")
+    assert td3["policy_kwargs"] == {"net_arch": [400, 300]} and td3["learning_starts"] == 10000
+    ppo = default_hyperparams(get_algo("ppo"), "Pendulum-v1")
+    assert ppo["n_envs"] == 4 and ppo["use_sde"] is True and ppo["gamma"] == 0.9
+    assert default_hyperparams(get_algo("sac"), "MountainCarContinuous-v0") == {"policy": "MlpPolicy"}
