@@ -1,0 +1,394 @@
+"""iLQR / DDP-style trajectory optimisation with control limits, batched over independent problems.
+
+Notation: ``x0 (..., n)``, ``U (..., T, m)``, ``X (..., T+1, n)``, gains ``K (..., T, m, n)``,
+feed-forward ``k (..., T, m)``; ``...`` are independent problems solved in one call, each with its
+own regularisation, line search and convergence.
+
+One iteration: linearise the dynamics and quadratise the cost along the current trajectory
+(:mod:`mbrl_agents.control.derivatives`, all time steps in one call), run the backward pass
+(Gauss-Newton iLQR: the dynamics' second derivatives are dropped), then a forward pass with a
+backtracking line search on the expected improvement, all step sizes rolled out in one batch.
+
+Backward pass, from ``V_x = phi_x(x_T)``, ``V_xx = phi_xx(x_T)``::
+
+    Q_x  = l_x  + A^T V_x            Q_u  = l_u  + B^T V_x
+    Q_xx = l_xx + A^T V_xx A         Q_uu = l_uu + B^T V_xx B       Q_ux = l_ux + B^T V_xx A
+    k, K = argmin_du 1/2 du^T (Q_uu + mu I) du + du^T (Q_u + Q_ux dx)    within the control box
+    V_x  = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k
+    V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K
+
+Control limits: box-DDP (Tassa, Mansard & Todorov, ICRA 2014). ``k`` solves the box-constrained
+QP for the step ``du`` in ``[u_min - u_t, u_max - u_t]`` by projected Newton (closed form for one
+action dimension); the rows of ``K`` of clamped dimensions are zero, the free rows are
+``-Q_uu,ff^-1 Q_ux,f``. Chosen over clamping the unconstrained solution because clamping breaks
+the quadratic model exactly where a swing-up lives (at the torque limit) and stalls the line
+search; box-DDP keeps the expected-improvement test valid.
+
+Regularisation (Levenberg-Marquardt on ``Q_uu``): ``mu`` rises by the factor ``delta`` (itself
+growing) when ``Q_uu + mu I`` is not positive definite on the free set or no step size is
+accepted, and falls after every accepted step; a problem whose ``mu`` exceeds ``mu_max`` stops.
+Convergence: relative cost change below ``tol`` after an accepted step, or an expected
+improvement below ``tol`` times the cost.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from mbrl_agents.control.derivatives import Method, linearize, quadratize, quadratize_final
+from mbrl_agents.control.rollout import rollout, trajectory_cost
+from mbrl_agents.types import Dynamics, FinalCost, PlanResult, StepCost
+
+Bound = float | Sequence[float] | Tensor | None
+
+
+@dataclass(frozen=True)
+class ILQRConfig:
+    """Settings of :func:`ilqr`."""
+
+    max_iterations: int = 100
+    """Iterations at most (each: derivatives, backward pass, line search)."""
+    tol: float = 1e-6
+    """Relative cost change (or expected improvement) below which a problem has converged."""
+    u_min: Bound = None
+    """Lower control bound, scalar or ``(m,)`` (None: unbounded)."""
+    u_max: Bound = None
+    """Upper control bound, scalar or ``(m,)`` (None: unbounded)."""
+    mu_init: float = 0.0
+    """Initial regularisation of Q_uu (0: plain Newton steps, exact in one iteration on LQ)."""
+    mu_min: float = 1e-6
+    """Smallest nonzero regularisation; below it mu is set to 0."""
+    mu_max: float = 1e10
+    """A problem whose regularisation would exceed this stops (reported as not converged)."""
+    delta0: float = 2.0
+    """Base factor of the regularisation schedule."""
+    alphas: tuple[float, ...] = tuple(10.0 ** (-3.0 * i / 10) for i in range(11))
+    """Line-search step sizes, tried all at once; the largest accepted one wins."""
+    min_ratio: float = 1e-4
+    """Accept a step when actual / expected improvement exceeds this (Armijo-like)."""
+    derivatives: Method = "autograd"
+    """How to differentiate dynamics and cost: ``autograd``, ``func`` or ``fd``."""
+    box_qp_iterations: int = 20
+    """Projected-Newton iterations of the box QP (two or more action dims)."""
+    final_gains: bool = True
+    """Recompute K, k at the returned trajectory (else they belong to the last linearisation)."""
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
+        if not self.alphas or any(not (0 < a <= 1) for a in self.alphas):
+            raise ValueError("alphas must be a non-empty sequence in (0, 1]")
+        if not (self.tol > 0 and self.delta0 > 1 and self.mu_init >= 0 and self.mu_max > 0):
+            raise ValueError("need tol > 0, delta0 > 1, mu_init >= 0, mu_max > 0")
+
+
+def _bounds(config: ILQRConfig, m: int, like: Tensor) -> tuple[Tensor | None, Tensor | None]:
+    def conv(b: Bound, name: str) -> Tensor | None:
+        if b is None:
+            return None
+        t = torch.as_tensor(b, dtype=like.dtype, device=like.device)
+        if t.numel() not in (1, m):
+            raise ValueError(f"{name} must be a scalar or have {m} entries (one per action), got {t.numel()}")
+        t = t.reshape(-1).expand(m).clone()
+        if not torch.isfinite(t).all() and not torch.isinf(t).all():
+            raise ValueError(f"{name} must be finite (or None), got {t.tolist()}")
+        return t
+
+    lo, hi = conv(config.u_min, "u_min"), conv(config.u_max, "u_max")
+    if lo is not None and hi is not None and bool((lo > hi).any()):
+        raise ValueError(f"u_min {lo.tolist()} exceeds u_max {hi.tolist()}")
+    return lo, hi
+
+
+def _clip(U: Tensor, lo: Tensor | None, hi: Tensor | None) -> Tensor:
+    if lo is None and hi is None:
+        return U
+    return torch.clamp(U, min=lo, max=hi)
+
+
+def box_qp(
+    H: Tensor, g: Tensor, lower: Tensor, upper: Tensor, iterations: int = 20
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Solves ``min 1/2 x^T H x + g^T x`` s.t. ``lower <= x <= upper`` by projected Newton.
+
+    Args:
+        H: ``(..., m, m)`` symmetric matrices.
+        g: ``(..., m)`` linear terms.
+        lower: ``(..., m)`` lower bounds (may be -inf).
+        upper: ``(..., m)`` upper bounds (may be +inf).
+        iterations: Newton iterations at most.
+
+    Returns:
+        ``(x (..., m), free (..., m) bool, ok (...) bool)``: the solution, which dimensions are
+        not clamped at a bound, and whether the free block of H was positive definite.
+    """
+    m = g.shape[-1]
+    eye = torch.eye(m, dtype=g.dtype, device=g.device)
+    if m == 1:
+        h = H[..., 0, 0]
+        ok = h > 0
+        safe = torch.where(ok, h, torch.ones_like(h))
+        x = torch.clamp(-g[..., 0] / safe, lower[..., 0], upper[..., 0])[..., None]
+        free = (x > lower) & (x < upper)
+        return x, free, ok
+    x = torch.clamp(torch.zeros_like(g), lower, upper)
+    steps = 0.5 ** torch.arange(12, dtype=g.dtype, device=g.device)
+    ok = torch.ones(g.shape[:-1], dtype=torch.bool, device=g.device)
+    free = torch.ones_like(g, dtype=torch.bool)
+
+    def value(v: Tensor) -> Tensor:
+        return 0.5 * torch.einsum("...i,...ij,...j->...", v, H, v) + (g * v).sum(-1)
+
+    for _ in range(iterations):
+        grad = g + (H @ x[..., None])[..., 0]
+        clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
+        free = ~clamped
+        pair = free[..., :, None] & free[..., None, :]
+        Hf = torch.where(pair, H, eye.expand_as(H))
+        L, info = torch.linalg.cholesky_ex(Hf)
+        ok = info == 0
+        gf = torch.where(free, grad, torch.zeros_like(grad))
+        if bool((gf.abs().amax(-1) < 1e-12).all()):
+            break
+        d = -torch.cholesky_solve(gf[..., None], torch.where(ok[..., None, None], L, eye))[..., 0]
+        d = torch.where(free & ok[..., None], d, torch.zeros_like(d))
+        cand = torch.clamp(x[None] + steps.view(-1, *([1] * x.dim())) * d[None], lower, upper)
+        v0, vc = value(x), value(cand)
+        accept = vc <= v0 + 0.1 * ((grad * (cand - x)).sum(-1))
+        first = torch.argmax(accept.to(torch.int8), dim=0)  # largest accepted step
+        any_acc = accept.any(dim=0)
+        chosen = torch.gather(cand, 0, first[None, ..., None].expand(1, *x.shape))[0]
+        x = torch.where(any_acc[..., None], chosen, x)
+    return x, free, ok
+
+
+@dataclass
+class _Backward:
+    K: Tensor
+    k: Tensor
+    dV1: Tensor
+    dV2: Tensor
+    ok: Tensor
+
+
+def _backward(
+    dynamics: Dynamics, cost: StepCost, final_cost: FinalCost | None, X: Tensor, U: Tensor, mu: Tensor,
+    lo: Tensor | None, hi: Tensor | None, config: ILQRConfig,
+) -> _Backward:
+    # Written in the joint variable z = (x, u) so that one time step costs few tensor ops: the
+    # loop over t is inherently sequential, and at model-based-RL sizes op overhead dominates.
+    n, m, T = X.shape[-1], U.shape[-1], U.shape[-2]
+    lin = linearize(dynamics, X[..., :-1, :], U, config.derivatives)
+    quad = quadratize(cost, X[..., :-1, :], U, config.derivatives)
+    batch = U.shape[:-2]
+    if final_cost is not None:
+        Vx, Vxx = quadratize_final(final_cost, X[..., -1, :], config.derivatives)
+    else:
+        Vx = X.new_zeros(*batch, n)
+        Vxx = X.new_zeros(*batch, n, n)
+    F = torch.cat((lin.A, lin.B), dim=-1)  # (..., T, n, n+m)
+    FT = F.transpose(-1, -2)
+    l_z = torch.cat((quad.l_x, quad.l_u), dim=-1)  # (..., T, n+m)
+    top = torch.cat((quad.l_xx, quad.l_ux.transpose(-1, -2)), dim=-1)
+    l_zz = torch.cat((top, torch.cat((quad.l_ux, quad.l_uu), dim=-1)), dim=-2)  # (..., T, n+m, n+m)
+    eye_m = torch.eye(m, dtype=X.dtype, device=X.device)
+    eye_n = torch.eye(n, dtype=X.dtype, device=X.device).expand(*batch, n, n)
+    reg = mu[..., None, None] * eye_m
+    inf = torch.tensor(math.inf, dtype=X.dtype, device=X.device)
+    bounded = lo is not None or hi is not None
+    if bounded:
+        lower = (lo - U) if lo is not None else -inf.expand_as(U)
+        upper = (hi - U) if hi is not None else inf.expand_as(U)
+    Ks: list[Tensor] = []
+    ks: list[Tensor] = []
+    oks: list[Tensor] = []
+    dV1s: list[Tensor] = []
+    dV2s: list[Tensor] = []
+    for t in range(T - 1, -1, -1):
+        FTt = FT[..., t, :, :]
+        Qz = l_z[..., t, :] + (FTt @ Vx[..., None])[..., 0]
+        Qzz = l_zz[..., t, :, :] + FTt @ (Vxx @ F[..., t, :, :])
+        Qu, Quu, Qux = Qz[..., n:], Qzz[..., n:, n:], Qzz[..., n:, :n]
+        Quu_r = Quu + reg
+        if m == 1:
+            h = Quu_r[..., 0, 0]
+            ok_t = h > 0
+            inv = torch.where(ok_t, 1.0 / h, torch.zeros_like(h))[..., None]
+            kt = -Qu * inv
+            Kt = -Qux * inv[..., None]
+            if bounded:
+                kc = torch.clamp(kt, lower[..., t, :], upper[..., t, :])
+                Kt = torch.where((kc == kt)[..., None], Kt, torch.zeros_like(Kt))
+                kt = kc
+        elif not bounded:
+            L, info = torch.linalg.cholesky_ex(Quu_r)
+            ok_t = info == 0
+            L = torch.where(ok_t[..., None, None], L, eye_m)
+            sol = -torch.cholesky_solve(torch.cat((Qu[..., None], Qux), dim=-1), L)
+            kt, Kt = sol[..., 0], sol[..., 1:]
+        else:
+            kt, free, ok_t = box_qp(Quu_r, Qu, lower[..., t, :], upper[..., t, :], config.box_qp_iterations)
+            pair = free[..., :, None] & free[..., None, :]
+            L, info = torch.linalg.cholesky_ex(torch.where(pair, Quu_r, eye_m.expand_as(Quu_r)))
+            ok_t = ok_t & (info == 0)
+            L = torch.where(ok_t[..., None, None], L, eye_m)
+            Kt = -torch.cholesky_solve(torch.where(free[..., None], Qux, torch.zeros_like(Qux)), L)
+            Kt = torch.where(free[..., None], Kt, torch.zeros_like(Kt))
+        # V(dx) = Q(dx, k + K dx): with M = [I; K], V_xx = M^T Q_zz M, V_x = M^T (Q_z + Q_zu k)
+        M = torch.cat((eye_n, Kt), dim=-2)  # (..., n+m, n)
+        MT = M.transpose(-1, -2)
+        Qzu_k = (Qzz[..., :, n:] @ kt[..., None])[..., 0]
+        Vx = (MT @ (Qz + Qzu_k)[..., None])[..., 0]
+        Vxx = MT @ Qzz @ M
+        Vxx = 0.5 * (Vxx + Vxx.transpose(-1, -2))
+        dV1s.append((kt * Qu).sum(-1))
+        dV2s.append(0.5 * (kt * Qzu_k[..., n:]).sum(-1))
+        Ks.append(Kt)
+        ks.append(kt)
+        oks.append(ok_t)
+    return _Backward(
+        K=torch.stack(Ks[::-1], dim=-3),
+        k=torch.stack(ks[::-1], dim=-2),
+        dV1=torch.stack(dV1s).sum(0),
+        dV2=torch.stack(dV2s).sum(0),
+        ok=torch.stack(oks).all(0),
+    )
+
+
+def _forward(
+    dynamics: Dynamics, cost: StepCost, final_cost: FinalCost | None, x0: Tensor, X: Tensor, U: Tensor,
+    K: Tensor, k: Tensor, alphas: Tensor, lo: Tensor | None, hi: Tensor | None,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Rolls out ``u = U + a k + K (x - X)`` for every step size at once: (a, ..., T+1, n) etc."""
+    a = alphas.view(-1, *([1] * (U.dim() - 1)))  # (A, 1..., 1)
+    x = x0.expand(alphas.shape[0], *X.shape[:-2], X.shape[-1])
+    xs, us = [x], []
+    for t in range(U.shape[-2]):
+        dx = x - X[..., t, :]
+        u = U[..., t, :] + a * k[..., t, :] + (K[..., t, :, :] @ dx[..., None])[..., 0]
+        u = _clip(u, lo, hi)
+        x = dynamics(x, u)
+        xs.append(x)
+        us.append(u)
+    Xn, Un = torch.stack(xs, dim=-2), torch.stack(us, dim=-2)
+    return Xn, Un, trajectory_cost(cost, Xn, Un, final_cost)
+
+
+def ilqr(
+    dynamics: Dynamics,
+    cost: StepCost,
+    x0: Tensor,
+    U0: Tensor,
+    config: ILQRConfig = ILQRConfig(),
+    final_cost: FinalCost | None = None,
+) -> PlanResult:
+    """Minimises ``sum_t cost(x_t, u_t) + final_cost(x_T)`` over ``U`` subject to the dynamics.
+
+    Args:
+        dynamics: batched differentiable ``(..., n), (..., m) -> (..., n)`` (the true model, or a
+            learned model's mean).
+        cost: per-step cost ``(..., n), (..., m) -> (...)``, twice differentiable.
+        x0: ``(..., n)`` initial states, one per problem.
+        U0: ``(..., T, m)`` initial action sequences (clipped into the bounds).
+        config: solver settings, control bounds among them.
+        final_cost: ``(..., n) -> (...)`` cost of ``x_T``, or None.
+
+    Returns:
+        ``PlanResult`` with ``X (..., T+1, n)``, ``U (..., T, m)``, ``K (..., T, m, n)``,
+        ``k (..., T, m)``, ``cost (...)``, ``iterations``, ``converged (...)`` and ``info``:
+        ``cost_history`` (list of ``(...)`` costs, one per iteration, starting with the initial
+        one), ``mu (...)`` final regularisation, ``stopped (...)`` problems that hit ``mu_max``.
+
+    Raises:
+        ValueError: for mismatched shapes, non-finite inputs, or a non-finite initial cost.
+    """
+    if x0.dim() < 1 or U0.dim() < 2:
+        raise ValueError(
+            f"x0 must be (..., n) and U0 (..., T, m), got {tuple(x0.shape)} and {tuple(U0.shape)}"
+        )
+    if x0.shape[:-1] != U0.shape[:-2]:
+        raise ValueError(
+            f"batch dims of x0 {tuple(x0.shape[:-1])} and U0 {tuple(U0.shape[:-2])} must match"
+        )
+    if U0.shape[-2] < 1:
+        raise ValueError("U0 must have a horizon T >= 1")
+    if not torch.isfinite(x0).all():
+        raise ValueError("x0 must be finite")
+    if not torch.isfinite(U0).all():
+        raise ValueError("U0 must be finite")
+    m = U0.shape[-1]
+    lo, hi = _bounds(config, m, U0)
+    batch = x0.shape[:-1]
+    U = _clip(U0.detach(), lo, hi)
+    with torch.no_grad():
+        X = rollout(dynamics, x0.detach(), U)
+        if X.shape[-1] != x0.shape[-1]:
+            raise ValueError(f"dynamics returned states of size {X.shape[-1]}, expected {x0.shape[-1]}")
+        J = trajectory_cost(cost, X, U, final_cost)
+    if J.shape != batch:
+        raise ValueError(f"cost must return one value per problem {tuple(batch)}, got {tuple(J.shape)}")
+    if not torch.isfinite(J).all():
+        raise ValueError("the initial trajectory has a non-finite cost (check x0, U0 and the dynamics)")
+    alphas = torch.tensor(config.alphas, dtype=U.dtype, device=U.device)
+    mu = torch.full(batch, config.mu_init, dtype=U.dtype, device=U.device)
+    delta = torch.ones(batch, dtype=U.dtype, device=U.device)
+    converged = torch.zeros(batch, dtype=torch.bool, device=U.device)
+    stopped = torch.zeros_like(converged)
+    history = [J.clone()]
+    bw: _Backward | None = None
+    fresh = False  # whether bw belongs to the current (X, U)
+    iterations = 0
+    for it in range(1, config.max_iterations + 1):
+        iterations = it
+        active = ~(converged | stopped)
+        bw = _backward(dynamics, cost, final_cost, X, U, mu, lo, hi, config)
+        fresh = True
+        # expected improvement tiny: already at a (local) optimum
+        small = (-(bw.dV1 + bw.dV2) <= config.tol * J.abs().clamp_min(1e-12)) & bw.ok & active
+        converged = converged | small
+        active = active & ~small
+        with torch.no_grad():
+            Xa, Ua, Ja = _forward(dynamics, cost, final_cost, x0.detach(), X, U, bw.K, bw.k, alphas, lo, hi)
+        a = alphas.view(-1, *([1] * len(batch)))
+        expected = -(a * bw.dV1 + a**2 * bw.dV2)
+        ratio = (J - Ja) / expected.clamp_min(1e-300)
+        accept = (ratio > config.min_ratio) & torch.isfinite(Ja) & (expected > 0) & bw.ok & active
+        any_acc = accept.any(dim=0)
+        first = torch.argmax(accept.to(torch.int8), dim=0)
+        pick = first.view(1, *batch)
+        Jn = torch.gather(Ja, 0, pick)[0]
+        Xn = torch.gather(Xa, 0, pick.view(1, *batch, 1, 1).expand(1, *X.shape))[0]
+        Un = torch.gather(Ua, 0, pick.view(1, *batch, 1, 1).expand(1, *U.shape))[0]
+        upd = any_acc
+        rel = (J - Jn).abs() / J.abs().clamp_min(1e-12)
+        X = torch.where(upd[..., None, None], Xn, X)
+        U = torch.where(upd[..., None, None], Un, U)
+        newly = upd & (rel < config.tol)
+        J = torch.where(upd, Jn, J)
+        if bool(upd.any()):
+            fresh = False
+        # regularisation schedule (Tassa et al.): down after success, up after failure
+        fail = active & ~upd
+        d0 = config.delta0
+        delta = torch.where(upd, torch.clamp(delta / d0, max=1.0 / d0), delta)
+        mu = torch.where(upd, mu * delta, mu)
+        mu = torch.where(upd & (mu < config.mu_min), torch.zeros_like(mu), mu)
+        delta = torch.where(fail, torch.clamp(delta * d0, min=d0), delta)
+        mu = torch.where(fail, torch.clamp(mu * delta, min=config.mu_min), mu)
+        stopped = stopped | (fail & (mu > config.mu_max))
+        converged = converged | newly
+        history.append(J.clone())
+        if bool((converged | stopped).all()):
+            break
+    assert bw is not None
+    if config.final_gains and not fresh:
+        bw = _backward(dynamics, cost, final_cost, X, U, mu, lo, hi, config)
+    return PlanResult(
+        X=X, U=U, K=bw.K, k=bw.k, cost=J, iterations=iterations, converged=converged,
+        info={"cost_history": history, "mu": mu, "stopped": stopped},
+    )
