@@ -1,0 +1,219 @@
+"""Policy tubes: local feedback laws around planned trajectories, and libraries of them.
+
+Notation: a tube is ``X (T+1, n)``, ``U (T, m)``, ``K (T, m, n)``; its policy at step ``t`` is
+``u = clip(U_t + K_t (x - X_t))``. A library stacks ``L`` tubes: ``X (L, T+1, n)`` etc. Queries
+``x (..., n)`` are batched.
+
+The lecture's closing thought on local solutions (after Atkeson 1994): one tube is a policy in a
+neighbourhood of one trajectory; "many tubes in good regions are a policy". :class:`TubeLibrary`
+acts from the nearest tube point in state space over all tubes and all times, so a set of iLQR
+solutions from a few start states becomes a global feedback policy with no online planning.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor
+
+from mbrl_agents.control.ilqr import ILQRConfig, ilqr
+from mbrl_agents.types import Dynamics, FinalCost, PlanResult, StepCost
+
+if TYPE_CHECKING:
+    from mbrl_agents.control.mpc import MPC
+
+#: ``state_diff(x (..., n), X (..., n)) -> (..., n)``: the difference x - X, e.g. with angles wrapped.
+StateDiff = Callable[[Tensor, Tensor], Tensor]
+
+
+def euclidean_diff(x: Tensor, X: Tensor) -> Tensor:
+    """The plain difference ``x - X``."""
+    return x - X
+
+
+def _clip(u: Tensor, u_min: Tensor | None, u_max: Tensor | None) -> Tensor:
+    return u if u_min is None and u_max is None else torch.clamp(u, min=u_min, max=u_max)
+
+
+@dataclass
+class TubePolicy:
+    """``u_t = clip(U_t + K_t (x - X_t))`` along one plan; past its end it keeps the last law."""
+
+    X: Tensor
+    """``(T+1, n)`` planned states."""
+    U: Tensor
+    """``(T, m)`` planned actions."""
+    K: Tensor
+    """``(T, m, n)`` feedback gains."""
+    u_min: Tensor | None = None
+    """``(m,)`` lower action bound, or None."""
+    u_max: Tensor | None = None
+    """``(m,)`` upper action bound, or None."""
+    state_diff: StateDiff = euclidean_diff
+    """How to subtract states (wrap angles here)."""
+
+    def __post_init__(self) -> None:
+        T = self.U.shape[-2]
+        if self.X.shape[-2] != T + 1 or self.K.shape[-3] != T:
+            shapes = f"X {tuple(self.X.shape)}, U {tuple(self.U.shape)}, K {tuple(self.K.shape)}"
+            raise ValueError(f"tube shapes disagree: {shapes}")
+
+    @classmethod
+    def from_plan(cls, plan: PlanResult, u_min: Tensor | None = None, u_max: Tensor | None = None,
+                  state_diff: StateDiff = euclidean_diff) -> TubePolicy:
+        """A tube from a solver's result (which must carry feedback gains ``K``)."""
+        if plan.K is None:
+            raise ValueError("this plan has no feedback gains (sampling planners return K=None)")
+        return cls(plan.X, plan.U, plan.K, u_min, u_max, state_diff)
+
+    @property
+    def horizon(self) -> int:
+        """Number of planned steps T."""
+        return int(self.U.shape[-2])
+
+    def __call__(self, x: Tensor, t: int) -> Tensor:
+        """The action at step ``t`` (clamped to the last step beyond the horizon) for ``x (..., n)``."""
+        t = min(max(t, 0), self.horizon - 1)
+        dx = self.state_diff(x, self.X[t])
+        return _clip(self.U[t] + (self.K[t] @ dx[..., None])[..., 0], self.u_min, self.u_max)
+
+
+@dataclass
+class TubeLibrary:
+    """Many tubes acting as one global policy: the nearest tube point decides the law.
+
+    Distance: ``|| W^(1/2) state_diff(x, X_{l,t}) ||`` over every tube ``l`` and every step
+    ``t < T`` (the last planned state has no action of its own).
+    """
+
+    X: Tensor
+    """``(L, T+1, n)`` planned states of the tubes."""
+    U: Tensor
+    """``(L, T, m)`` planned actions."""
+    K: Tensor
+    """``(L, T, m, n)`` feedback gains."""
+    weights: Tensor
+    """``(n,)`` metric weights of the nearest-point search."""
+    u_min: Tensor | None = None
+    """``(m,)`` lower action bound, or None."""
+    u_max: Tensor | None = None
+    """``(m,)`` upper action bound, or None."""
+    state_diff: StateDiff = euclidean_diff
+    """How to subtract states (wrap angles here)."""
+
+    def __post_init__(self) -> None:
+        L, T = self.U.shape[0], self.U.shape[1]
+        if self.X.shape[:2] != (L, T + 1) or self.K.shape[:2] != (L, T):
+            shapes = f"X {tuple(self.X.shape)}, U {tuple(self.U.shape)}, K {tuple(self.K.shape)}"
+            raise ValueError(f"library shapes disagree: {shapes}")
+
+    @classmethod
+    def build(
+        cls,
+        dynamics: Dynamics,
+        cost: StepCost,
+        starts: Tensor,
+        U0: Tensor,
+        config: ILQRConfig,
+        final_cost: FinalCost | None = None,
+        weights: Tensor | None = None,
+        state_diff: StateDiff = euclidean_diff,
+    ) -> tuple[TubeLibrary, PlanResult]:
+        """Solves one iLQR problem per start state -- all in one batched call -- and stacks the tubes.
+
+        Args:
+            dynamics: batched dynamics.
+            cost: per-step cost.
+            starts: ``(L, n)`` start states.
+            U0: ``(L, T, m)`` or ``(T, m)`` initial action sequences.
+            config: iLQR settings (bounds are copied into the library).
+            final_cost: cost of the last state, or None.
+            weights: ``(n,)`` metric weights (default ones).
+            state_diff: state difference for the nearest-point search and the feedback.
+
+        Returns:
+            ``(library, plans)``: the library and the batched iLQR result behind it.
+        """
+        if starts.dim() != 2:
+            raise ValueError(f"starts must be (L, n), got {tuple(starts.shape)}")
+        if U0.dim() == 2:
+            U0 = U0.expand(starts.shape[0], *U0.shape)
+        plans = ilqr(dynamics, cost, starts, U0, config, final_cost=final_cost)
+        assert plans.K is not None
+        like = plans.U
+
+        def bound(b: object) -> Tensor | None:
+            if b is None:
+                return None
+            return torch.as_tensor(b, dtype=like.dtype, device=like.device).reshape(-1).expand(like.shape[-1])
+
+        lo, hi = bound(config.u_min), bound(config.u_max)
+        w = torch.ones(starts.shape[-1], dtype=like.dtype) if weights is None else weights.to(like.dtype)
+        return cls(plans.X, plans.U, plans.K, w, lo, hi, state_diff), plans
+
+    @classmethod
+    def from_mpc(
+        cls,
+        mpc: MPC,
+        dynamics: Dynamics,
+        starts: Tensor,
+        steps: int,
+        weights: Tensor | None = None,
+    ) -> TubeLibrary:
+        """Tubes recorded from closed-loop receding-horizon iLQR, one per start, all run at once.
+
+        Each tube point is the state reached, the action of the iLQR plan made there and that
+        plan's first feedback gain (the local LQR law around the iLQR solution). Open-loop tubes
+        from long horizons fall into poor local optima from many starts (e.g. spinning through
+        the top); re-planning along the way gives tubes that end stabilised.
+
+        Args:
+            mpc: an MPC around an iLQR planner (its plans must carry gains); it is reset first.
+            dynamics: the dynamics to simulate the closed loop with.
+            starts: ``(L, n)`` start states.
+            steps: tube length T.
+            weights: ``(n,)`` metric weights (default ones).
+
+        Returns:
+            The library, with ``mpc``'s bounds and state difference.
+        """
+        mpc.reset()
+        x = starts
+        xs, us, ks = [x], [], []
+        with torch.no_grad():
+            for _ in range(steps):
+                u = mpc.act(x)
+                if mpc.plan is None or mpc.plan.K is None:
+                    raise ValueError("from_mpc needs a planner that returns feedback gains (iLQR)")
+                ks.append(mpc.plan.K[..., mpc.steps_since_plan - 1, :, :])
+                us.append(u)
+                x = dynamics(x, u)
+                xs.append(x)
+        like = starts
+        w = torch.ones(starts.shape[-1], dtype=like.dtype, device=like.device) if weights is None else weights
+
+        def bound(b: object) -> Tensor | None:
+            if b is None:
+                return None
+            return torch.as_tensor(b, dtype=like.dtype, device=like.device).reshape(-1).expand(mpc.action_dim)
+
+        return cls(torch.stack(xs, 1), torch.stack(us, 1), torch.stack(ks, 1), w.to(like.dtype),
+                   bound(mpc.u_min), bound(mpc.u_max), mpc.state_diff)
+
+    def nearest(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Indices ``(tube (...), step (...))`` of the nearest tube point to each ``x (..., n)``."""
+        pts = self.X[:, :-1, :]  # (L, T, n)
+        d = self.state_diff(x[..., None, None, :], pts)  # (..., L, T, n)
+        dist = (d * d * self.weights).sum(-1).flatten(-2)  # (..., L*T)
+        idx = torch.argmin(dist, dim=-1)
+        T = pts.shape[1]
+        return idx // T, idx % T
+
+    def __call__(self, x: Tensor) -> Tensor:
+        """The library's action ``(..., m)`` for states ``x (..., n)``."""
+        tube, t = self.nearest(x)
+        dx = self.state_diff(x, self.X[tube, t])
+        return _clip(self.U[tube, t] + (self.K[tube, t] @ dx[..., None])[..., 0], self.u_min, self.u_max)
