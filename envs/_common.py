@@ -5,6 +5,8 @@ Kept tiny on purpose: ``envs`` depends on nothing of ours, so what several envs 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any, TypeVar
 
@@ -17,11 +19,12 @@ from gymnasium import spaces
 Array = TypeVar("Array", np.ndarray, torch.Tensor)
 
 _NUMPY_OPS = SimpleNamespace(
-    sin=np.sin, cos=np.cos, clip=np.clip, remainder=np.remainder, einsum=np.einsum,
+    sin=np.sin, cos=np.cos, atan2=np.arctan2, clip=np.clip, remainder=np.remainder, einsum=np.einsum,
     stack=lambda xs: np.stack(xs, axis=-1),
 )
 _TORCH_OPS = SimpleNamespace(
-    sin=torch.sin, cos=torch.cos, clip=torch.clamp, remainder=torch.remainder, einsum=torch.einsum,
+    sin=torch.sin, cos=torch.cos, atan2=torch.atan2, clip=torch.clamp, remainder=torch.remainder,
+    einsum=torch.einsum,
     stack=lambda xs: torch.stack(xs, dim=-1),
 )
 
@@ -65,3 +68,33 @@ def validate_action(action: object, space: spaces.Space[Any]) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"action must be finite, got {arr.tolist()}")
     return arr
+
+
+@dataclass(frozen=True)
+class EnvModel:
+    """An env's own model for planners: batched torch functions on its internal state.
+
+    The internal state may differ from the observation (the pendulum observes ``[cos, sin,
+    phi_dot]`` of the state ``[phi, phi_dot]``); ``state_from_obs`` recovers it, so that a
+    controller that only sees observations (like an SB3 policy) can plan on the true model.
+    """
+
+    dynamics: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    """``(state (..., n), action (..., m)) -> next state (..., n)``."""
+    reward: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    """``(state (..., n), action (..., m)) -> reward (...)``, the env's reward of that step."""
+    state_from_obs: Callable[[torch.Tensor], torch.Tensor]
+    """``observation (..., d) -> state (..., n)``."""
+    state_diff: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    """``(a (..., n), b (..., n)) -> a - b (..., n)`` with angles wrapped."""
+    state_dim: int
+    """n."""
+    action_low: np.ndarray
+    """``(m,)`` lower action bound."""
+    action_high: np.ndarray
+    """``(m,)`` upper action bound."""
+
+
+def plain_diff(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a - b``, for states without angles."""
+    return a - b

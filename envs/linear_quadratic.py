@@ -19,7 +19,7 @@ import torch
 from gymnasium import spaces
 from numpy.typing import ArrayLike
 
-from envs._common import Array, ops, validate_action
+from envs._common import Array, EnvModel, ops, plain_diff, validate_action
 
 #: The default system: two coupled, open-loop unstable second-order systems (spectral radius
 #: about 1.07), sampled at 0.1 s, with a constant drift c != 0.
@@ -194,10 +194,11 @@ class LinearQuadraticEnv(gym.Env[np.ndarray, np.ndarray]):
     ## Arguments
 
     ``gym.make("mbrl/LinearQuadratic-v0", A=..., B=..., c=..., Q=..., R=..., noise_std=0.0,
-    action_bound=10.0, reset_scale=1.0)``; ``max_episode_steps`` for direct construction.
+    action_bound=10.0, reset_scale=1.0, render_mode=None)``; ``max_episode_steps`` for direct
+    construction. ``render_mode="rgb_array"`` draws the state and the last action as bars.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(
         self,
@@ -238,8 +239,10 @@ class LinearQuadraticEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(f"action_bound must be finite and > 0, got {action_bound}")
         if max_episode_steps is not None and max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
-        if render_mode is not None:
-            raise ValueError(f"LinearQuadratic-v0 does not render (render_mode={render_mode!r})")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"unknown render_mode {render_mode!r}; valid: {self.metadata['render_modes']}"
+            )
         self.noise_std = float(noise_std)
         self.reset_scale = float(reset_scale)
         self.max_episode_steps = max_episode_steps
@@ -249,6 +252,7 @@ class LinearQuadraticEnv(gym.Env[np.ndarray, np.ndarray]):
         self.action_space = spaces.Box(-action_bound, action_bound, shape=(m,), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float64)
         self.state = np.zeros(n)
+        self._last_u = np.zeros(m)
         self._steps = 0
 
     def reset(
@@ -257,6 +261,7 @@ class LinearQuadraticEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         s = self.reset_scale
         self.state = self.np_random.uniform(-s, s, size=self.params.n)
+        self._last_u = np.zeros(self.params.m)
         self._steps = 0
         return self.state.copy(), {}
 
@@ -272,6 +277,52 @@ class LinearQuadraticEnv(gym.Env[np.ndarray, np.ndarray]):
         if self.noise_std > 0:
             nxt = nxt + self.noise_std * self.np_random.standard_normal(self.params.n)
         self.state = nxt
+        self._last_u = u
         self._steps += 1
         truncated = self.max_episode_steps is not None and self._steps >= self.max_episode_steps
         return self.state.copy(), rew, False, truncated, terms
+
+    def render(self) -> np.ndarray | None:
+        """``rgb_array``: one bar per state entry (blue) and per last action (green), +-3 full scale."""
+        if self.render_mode != "rgb_array":
+            return None
+        return render_bars(self.state, self._last_u, scale=3.0)
+
+    def env_model(self) -> EnvModel:
+        """This env's exact (noise-free) model for planners; the observation is the state."""
+        params, n, m = self.params, self.params.n, self.params.m
+        return EnvModel(
+            dynamics=lambda x, u: dynamics(x, u, params),
+            reward=lambda x, u: reward(x, u, params),
+            state_from_obs=lambda o: o,
+            state_diff=plain_diff,
+            state_dim=n,
+            action_low=np.full(m, -self.action_bound),
+            action_high=np.full(m, self.action_bound),
+        )
+
+
+def render_bars(x: np.ndarray, u: np.ndarray, scale: float, size: int = 256) -> np.ndarray:
+    """Draws state entries (blue) and actions (green) as bars around a midline, numpy only.
+
+    Args:
+        x: ``(n,)`` state.
+        u: ``(m,)`` action.
+        scale: value drawn at full bar height.
+        size: image side in pixels.
+
+    Returns:
+        ``(size, size, 3)`` uint8 image.
+    """
+    img = np.full((size, size, 3), 255, dtype=np.uint8)
+    values = list(np.clip(x / scale, -1, 1)) + list(np.clip(u / scale, -1, 1))
+    colors = [(60, 90, 200)] * len(x) + [(60, 160, 60)] * len(u)
+    width = size // (len(values) + 1)
+    mid = size // 2
+    img[mid, :] = (0, 0, 0)
+    for i, (v, color) in enumerate(zip(values, colors)):
+        x0 = (i + 1) * width - width // 3
+        h = int(round(abs(v) * (mid - 8)))
+        top, bottom = (mid - h, mid) if v > 0 else (mid, mid + h)
+        img[top:bottom + 1, x0:x0 + 2 * width // 3] = color
+    return img

@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from envs._common import Array, ops, validate_action
+from envs._common import Array, EnvModel, ops, validate_action
 
 ObsMode = Literal["sincos", "angle"]
 OBS_MODES: tuple[str, ...] = ("sincos", "angle")
@@ -159,6 +159,30 @@ def observation(state: Array, mode: ObsMode = "sincos") -> Array:
     raise ValueError(f"unknown obs mode {mode!r}; valid: {', '.join(OBS_MODES)}")
 
 
+def state_from_observation(obs: Array, mode: ObsMode = "sincos") -> Array:
+    """Inverts :func:`observation`: ``[cos, sin, phi_dot] -> [phi, phi_dot]`` (phi in [-pi, pi]).
+
+    Args:
+        obs: ``(..., 3)`` or ``(..., 2)`` observations of the given mode.
+        mode: the observation mode.
+
+    Returns:
+        ``(..., 2)`` states.
+    """
+    xp = ops(obs)
+    if mode == "sincos":
+        return xp.stack((xp.atan2(obs[..., 1], obs[..., 0]), obs[..., 2]))
+    if mode == "angle":
+        return xp.stack((obs[..., 0], obs[..., 1]))
+    raise ValueError(f"unknown obs mode {mode!r}; valid: {', '.join(OBS_MODES)}")
+
+
+def state_diff(a: Array, b: Array) -> Array:
+    """``a - b`` for states ``(..., 2)``, with the angle difference wrapped into [-pi, pi)."""
+    d = a - b
+    return ops(d).stack((wrap_angle(d[..., 0]), d[..., 1]))
+
+
 def energy(state: Array, params: PendulumParams = PendulumParams()) -> Array:
     """Mechanical energy 1/2 m l^2 phi_dot^2 + m g l cos(phi) (upright is the maximum).
 
@@ -291,6 +315,19 @@ class PendulumSwingUpEnv(gym.Env[np.ndarray, np.ndarray]):
         self.state = dynamics(state, u, self.params)
         self._last_u = float(np.clip(u[0], -self.params.max_torque, self.params.max_torque))
         return self._get_obs(), rew, False, False, terms
+
+    def env_model(self) -> EnvModel:
+        """This env's exact model (dynamics, reward, state from observation) for planners."""
+        params, mode = self.params, self.obs_mode
+        return EnvModel(
+            dynamics=lambda x, u: dynamics(x, u, params),
+            reward=lambda x, u: reward(x, u, params),
+            state_from_obs=lambda o: state_from_observation(o, mode),
+            state_diff=state_diff,
+            state_dim=2,
+            action_low=np.array([-params.max_torque]),
+            action_high=np.array([params.max_torque]),
+        )
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":

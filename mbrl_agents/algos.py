@@ -20,9 +20,10 @@ from typing import Any
 import numpy as np
 import yaml
 from stable_baselines3 import PPO, SAC, TD3
-from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 from torch import nn
+
+from mbrl_agents.agents import CEMOracle, ILQROracle, RandomAgent
 
 #: Hyper-parameter keys that are not constructor arguments but are understood by the trainer.
 SPECIAL_KEYS: frozenset[str] = frozenset({"n_timesteps", "n_envs", "noise_type", "noise_std"})
@@ -47,10 +48,15 @@ class AlgoSpec:
 
     name: str
     """The CLI name (``--algo``)."""
-    cls: type[BaseAlgorithm]
-    """The algorithm class, SB3's constructor and ``learn`` API."""
+    cls: type[Any]
+    """The algorithm class: SB3's constructor, ``learn`` and ``predict`` API."""
     hyperparams_file: str | None
     """File name in ``mbrl_agents/hyperparams`` with the per-env defaults, or None for none."""
+
+    @property
+    def learns(self) -> bool:
+        """False for agents that only act (oracles, random): they take ``total_timesteps=0`` only."""
+        return bool(getattr(self.cls, "learns", True))
 
     @property
     def takes_policy(self) -> bool:
@@ -70,7 +76,7 @@ class AlgoSpec:
 ALGOS: dict[str, AlgoSpec] = {}
 
 
-def register_algo(name: str, cls: type[BaseAlgorithm], hyperparams_file: str | None = None) -> None:
+def register_algo(name: str, cls: type[Any], hyperparams_file: str | None = None) -> None:
     """Registers an algorithm under a CLI name.
 
     Args:
@@ -219,3 +225,6 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
 register_algo("sac", SAC, "sac.yml")
 register_algo("td3", TD3, "td3.yml")
 register_algo("ppo", PPO, "ppo.yml")
+register_algo("ilqr-oracle", ILQROracle, "ilqr-oracle.yml")
+register_algo("cem-oracle", CEMOracle, "cem-oracle.yml")
+register_algo("random", RandomAgent)

@@ -25,7 +25,6 @@ import gymnasium as gym
 import numpy as np
 import torch
 import yaml
-from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -135,7 +134,7 @@ class PreparedRun:
 
     config: TrainConfig
     spec: AlgoSpec
-    model: BaseAlgorithm
+    model: Any
     eval_env: VecEnv
     total_timesteps: int
     n_envs: int
@@ -168,7 +167,9 @@ def prepare(config: TrainConfig) -> PreparedRun:
     n_envs = config.n_envs or int(special.get("n_envs", 1))
     total = config.total_timesteps
     if total is None:
-        total = int(float(special.get("n_timesteps", FALLBACK_TIMESTEPS)))
+        total = int(float(special.get("n_timesteps", FALLBACK_TIMESTEPS if spec.learns else 0)))
+    if total > 0 and not spec.learns:
+        raise ConfigError(f"{spec.name} does not learn: use --total-timesteps 0 (evaluation only)")
     env_kwargs = dict(config.env_kwargs)
     env = make_vec_env(config.env, n_envs=n_envs, seed=config.seed, env_kwargs=env_kwargs)
     eval_env = make_vec_env(config.env, n_envs=1, seed=config.seed + EVAL_SEED_OFFSET,
@@ -218,7 +219,7 @@ def _versions() -> dict[str, str]:
     }
 
 
-def _evaluate(model: BaseAlgorithm, env: VecEnv, episodes: int) -> list[float]:
+def _evaluate(model: Any, env: VecEnv, episodes: int) -> list[float]:
     rewards, _ = evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True,
                                  return_episode_rewards=True)
     return [float(r) for r in rewards]  # type: ignore[union-attr]

@@ -4,27 +4,86 @@
 Usage:
     python scripts/bench.py                # every section
     python scripts/bench.py --only envs    # one section
+    python scripts/bench.py --quick        # every size shrunk: a smoke test (< 60 s), not a measurement
+
+Sections:
+    envs           env steps per second with random actions.
+    ilqr_mpc       iLQR-MPC decision time on the swing-up (horizon 30, warm start, 1 and 2 iterations)
+                   and the return of the 200-step closed loop on the torch model; target <= 10 ms.
+    ilqr_batch     256 pendulum iLQR problems in one batched call vs 256 single calls; target >= 20x.
+    cem_mpc        CEM (P=500), iCEM (P=300) and MPPI (K=1000) MPC decision time and return.
+    ilqr_scaling   iLQR time per iteration vs horizon (pendulum) and vs state dimension (random LQ
+                   systems), with plots ``ilqr_vs_horizon.png`` and ``ilqr_vs_state_dim.png``.
+    peers          pytorch-mppi's MPPI and mpc.pytorch's box-DDP next to ours, where installed
+                   (``pip install -e .[bench]``; mpc with ``pip install --no-deps mpc``, see setup.cfg).
 
 Thread setting: torch and BLAS run with one thread (``torch.set_num_threads(1)``,
 ``OPENBLAS_NUM_THREADS=1``) unless ``--threads`` says otherwise; every JSON records it, with the
-machine's core count. Figures are medians over repeats.
+machine's core count. Figures are medians over repeats (decision times: median and 90th percentile
+over every decision of every repeated episode). Every section is deterministic apart from its
+timings: all randomness comes from seeded generators, and the MPC sections check that repeated
+episodes give the same return. All planning runs in float64 on the CPU.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import statistics
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+HORIZON = 30
+"""Planning horizon of the MPC sections (steps of 0.05 s)."""
+EPISODE_STEPS = 200
+"""Length of the swing-up episode (the env's truncation)."""
+U_MAX = 3.0
+"""The swing-up's torque limit."""
+TARGET_MS = 10.0
+"""Target median decision time of iLQR-MPC and CEM-MPC."""
+TARGET_SPEEDUP = 20.0
+"""Target throughput ratio of one batched iLQR call over sequential single calls."""
+TINY_TOL = 1e-300
+"""iLQR tolerance that (practically) never declares convergence: a fixed number of iterations."""
+INSTALL_HINT = "not installed: pip install -e .[bench]"
+
+Row = dict[str, Any]
+Act = Callable[["Tensor"], "Tensor"]
+
+
+@dataclass(frozen=True)
+class Opts:
+    """What every section gets from the command line."""
+
+    repeats: int
+    """Timed repeats (medians are taken over them)."""
+    quick: bool
+    """Shrink every size (smoke test)."""
+    out: Path
+    """Folder of the JSON files and plots."""
+
+    def size(self, full: Any, quick: Any) -> Any:
+        """``quick`` in quick mode, else ``full``."""
+        return quick if self.quick else full
+
+    @property
+    def episodes(self) -> int:
+        """Repeated closed-loop episodes per MPC controller (at most 3: each has 200 decisions)."""
+        return max(1, min(self.repeats, 3))
 
 
 def _machine(threads: int) -> dict[str, Any]:
@@ -40,7 +99,139 @@ def _machine(threads: int) -> dict[str, Any]:
     }
 
 
-def bench_envs(repeats: int) -> list[dict[str, Any]]:
+def _median_time(fn: Callable[[], Any], repeats: int, warmup: bool = True) -> float:
+    """Median wall time of ``fn()`` in seconds over ``repeats`` calls (after one untimed call)."""
+    if warmup:
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def _timed(fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
+    """``(fn(*args), wall seconds)``."""
+    start = time.perf_counter()
+    result = fn(*args)
+    return result, time.perf_counter() - start
+
+
+def _version(dist: str) -> str:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+# --------------------------------------------------------------------------------------------
+# The swing-up as a planning problem
+# --------------------------------------------------------------------------------------------
+
+
+class SwingUp(NamedTuple):
+    """The lecture's pendulum swing-up as batched torch functions (float64)."""
+
+    dynamics: Callable[[Tensor, Tensor], Tensor]
+    """``(..., 2), (..., 1) -> (..., 2)``."""
+    reward: Callable[[Tensor, Tensor], Tensor]
+    """The env reward ``(..., 2), (..., 1) -> (...)``."""
+    cost: Callable[[Tensor, Tensor], Tensor]
+    """Per-step planning cost, ``-reward``."""
+    final_cost: Callable[[Tensor], Tensor]
+    """The state part of the cost at ``x_T`` (used where a solver's horizon convention needs it)."""
+    state_diff: Callable[[Tensor, Tensor], Tensor]
+    """``a - b`` with the angle difference wrapped."""
+    hanging: Tensor
+    """``(2,)`` the start state ``[pi, 0]``."""
+
+
+def swing_up() -> SwingUp:
+    """The swing-up's functions and start state."""
+    import torch
+
+    from envs.pendulum_swingup import ANGLE_WEIGHT, VELOCITY_WEIGHT, dynamics, reward, wrap_angle
+
+    def cost(x: Tensor, u: Tensor) -> Tensor:
+        return -reward(x, u)
+
+    def final_cost(x: Tensor) -> Tensor:
+        return ANGLE_WEIGHT * wrap_angle(x[..., 0]) ** 2 + VELOCITY_WEIGHT * x[..., 1] ** 2
+
+    def state_diff(a: Tensor, b: Tensor) -> Tensor:
+        d = a - b
+        return torch.stack((wrap_angle(d[..., 0]), d[..., 1]), -1)
+
+    hanging = torch.tensor([math.pi, 0.0], dtype=torch.float64)
+    return SwingUp(dynamics, reward, cost, final_cost, state_diff, hanging)
+
+
+def _closed_loop(act: Act, sw: SwingUp, steps: int) -> tuple[list[float], float, Tensor]:
+    """Runs ``act`` from hanging on the torch model.
+
+    Returns:
+        ``(seconds per decision, return, final state)``.
+    """
+    x = sw.hanging
+    times: list[float] = []
+    ret = 0.0
+    for _ in range(steps):
+        start = time.perf_counter()
+        u = act(x)
+        times.append(time.perf_counter() - start)
+        ret += float(sw.reward(x, u))
+        x = sw.dynamics(x, u).detach()
+    return times, ret, x
+
+
+def _episodes(make_act: Callable[[], Act], sw: SwingUp, steps: int, episodes: int) -> Row:
+    """Decision-time statistics and return of ``episodes`` identical closed-loop episodes.
+
+    Args:
+        make_act: builds a fresh controller (seeded, no warm start) and returns its ``act``.
+        sw: the swing-up.
+        steps: episode length.
+        episodes: repeats; decision times are pooled over them.
+
+    Returns:
+        A row fragment: decision-time median, p90 and mean (ms), the return, whether every repeat
+        gave the same return, and the final (wrapped) angle and velocity.
+    """
+    import numpy as np
+
+    from envs.pendulum_swingup import wrap_angle
+
+    make_act()(sw.hanging)  # one untimed decision: one-off costs (lazy init, allocator) stay out
+    times: list[float] = []
+    returns: list[float] = []
+    x = sw.hanging
+    for _ in range(episodes):
+        t, ret, x = _closed_loop(make_act(), sw, steps)
+        times += t
+        returns.append(ret)
+    ms = 1e3 * np.asarray(times)
+    angle, velocity = float(wrap_angle(x[0])), float(x[1])
+    return {
+        "steps": steps,
+        "episodes": episodes,
+        "median_ms": float(np.median(ms)),
+        "p90_ms": float(np.percentile(ms, 90)),
+        "mean_ms": float(ms.mean()),
+        "return": returns[0],
+        "deterministic": max(returns) == min(returns),
+        "final_angle": angle,
+        "final_velocity": velocity,
+        "upright_at_end": abs(angle) < 0.1 and abs(velocity) < 0.5,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------------
+
+
+def bench_envs(opts: Opts) -> list[Row]:
     """Env steps per second of a single env with random actions (reset when an episode ends)."""
     import gymnasium as gym
 
@@ -56,9 +247,9 @@ def bench_envs(repeats: int) -> list[dict[str, Any]]:
         env = gym.make(env_id, **kwargs)
         env.reset(seed=0)
         env.action_space.seed(0)
-        actions = [env.action_space.sample() for _ in range(2000)]
+        actions = [env.action_space.sample() for _ in range(opts.size(2000, 200))]
         rates = []
-        for _ in range(repeats):
+        for _ in range(opts.repeats):
             start = time.perf_counter()
             for a in actions:
                 _, _, term, trunc, _ = env.step(a)
@@ -69,30 +260,437 @@ def bench_envs(repeats: int) -> list[dict[str, Any]]:
     return rows
 
 
-SECTIONS: dict[str, Callable[[int], list[dict[str, Any]]]] = {"envs": bench_envs}
+def bench_ilqr_mpc(opts: Opts) -> list[Row]:
+    """iLQR-MPC on the swing-up: per-decision wall time and the closed-loop return.
+
+    Horizon 30, re-planning every step, warm-started with the previous plan shifted by one step,
+    ``ILQRConfig(u_min=-3, u_max=3, max_iterations=1 or 2)``. Each setting is also run with
+    ``final_gains=False``: with re-planning every step the MPC never uses the gains at the returned
+    plan, and recomputing them costs one more linearisation and backward pass per decision.
+    """
+    from mbrl_agents.control import ILQRConfig, ilqr
+    from mbrl_agents.control.mpc import MPC, MPCConfig
+
+    sw = swing_up()
+    steps = opts.size(EPISODE_STEPS, 10)
+    rows = []
+    for iterations in (1, 2):
+        for final_gains in (True, False):
+            cfg = ILQRConfig(u_min=-U_MAX, u_max=U_MAX, max_iterations=iterations, final_gains=final_gains)
+
+            def make_act(cfg: ILQRConfig = cfg) -> Act:
+                def planner(x: Tensor, U0: Tensor) -> Any:
+                    return ilqr(sw.dynamics, sw.cost, x, U0, config=cfg)
+
+                mpc = MPC(planner, 1, MPCConfig(horizon=HORIZON), -U_MAX, U_MAX, sw.state_diff)
+                return mpc.act
+
+            stats = _episodes(make_act, sw, steps, opts.episodes)
+            rows.append({
+                "planner": "ilqr", "horizon": HORIZON, "max_iterations": iterations,
+                "final_gains": final_gains, **stats, "target_median_ms": TARGET_MS,
+                "meets_target": stats["median_ms"] <= TARGET_MS,
+            })
+    return rows
 
 
-def main() -> int:
+def bench_ilqr_batch(opts: Opts) -> list[Row]:
+    """256 independent pendulum iLQR problems: one batched call vs one call per problem.
+
+    Random start states (``phi ~ U(-pi, pi)``, ``phi_dot ~ U(-2, 2)``, seed 0), horizon 30, zero
+    initial actions, a fixed 10 iterations (tolerance 1e-300). Every problem of the batched call
+    runs every iteration; ``sequential_iterations_*`` shows whether a single call stopped earlier
+    (which would favour the sequential side). ``max_rel_cost_diff`` checks that both give the same
+    plans.
+    """
+    import torch
+
+    from mbrl_agents.control import ILQRConfig, ilqr
+
+    sw = swing_up()
+    N, iterations = opts.size(256, 16), opts.size(10, 3)
+    gen = torch.Generator().manual_seed(0)
+    phi = (2 * torch.rand(N, generator=gen, dtype=torch.float64) - 1) * math.pi
+    phi_dot = (2 * torch.rand(N, generator=gen, dtype=torch.float64) - 1) * 2.0
+    x0 = torch.stack((phi, phi_dot), -1)
+    U0 = torch.zeros(N, HORIZON, 1, dtype=torch.float64)
+    cfg = ILQRConfig(u_min=-U_MAX, u_max=U_MAX, max_iterations=iterations, tol=TINY_TOL)
+
+    batched = ilqr(sw.dynamics, sw.cost, x0, U0, config=cfg)
+    t_batch = _median_time(lambda: ilqr(sw.dynamics, sw.cost, x0, U0, config=cfg), opts.repeats, warmup=False)
+
+    seq_repeats = opts.episodes  # at most 3: one sequential pass is N full solves
+    singles: list[Any] = []
+
+    def sequential() -> None:
+        singles[:] = [ilqr(sw.dynamics, sw.cost, x0[i], U0[i], config=cfg) for i in range(N)]
+
+    t_seq = _median_time(sequential, seq_repeats, warmup=False)
+    seq_cost = torch.stack([r.cost for r in singles])
+    seq_iters = [r.iterations for r in singles]
+    rel = ((batched.cost - seq_cost).abs() / seq_cost.abs().clamp_min(1e-12)).max()
+    return [{
+        "problems": N, "horizon": HORIZON, "iterations": iterations,
+        "batched_iterations_run": batched.iterations,
+        "sequential_iterations_min": min(seq_iters),
+        "sequential_iterations_mean": statistics.fmean(seq_iters),
+        "batched_s": t_batch, "sequential_s": t_seq, "sequential_repeats": seq_repeats,
+        "batched_problems_per_s": N / t_batch, "sequential_problems_per_s": N / t_seq,
+        "speedup": t_seq / t_batch, "target_speedup": TARGET_SPEEDUP,
+        "meets_target": t_seq / t_batch >= TARGET_SPEEDUP, "max_rel_cost_diff": float(rel),
+    }]
+
+
+def bench_cem_mpc(opts: Opts) -> list[Row]:
+    """Sampling-based MPC on the swing-up (true model, horizon 30, warm start by shifting).
+
+    CEM with population 500 and 3 iterations (50 elites), iCEM with population 300 (its defaults
+    otherwise: 3 iterations, 10 elites, coloured noise beta 2, 30 % kept elites) and MPPI with
+    K=1000 samples (1 iteration, sigma 1, lambda 1), side by side: decision time and the return of
+    one 200-step episode. One seeded generator per episode feeds all of a planner's noise.
+    """
+    import torch
+
+    from mbrl_agents.control import CEMConfig, ICEMConfig, MPPIConfig, cem, icem, mppi
+    from mbrl_agents.control.mpc import MPC, MPCConfig
+
+    sw = swing_up()
+    steps = opts.size(EPISODE_STEPS, 10)
+    p_cem, p_icem, p_mppi = opts.size(500, 50), opts.size(300, 30), opts.size(1000, 100)
+    bounds = {"u_min": -U_MAX, "u_max": U_MAX}
+    planners: list[tuple[str, Callable[..., Any], Any, float | None]] = [
+        ("cem", cem, CEMConfig(population=p_cem, num_elites=min(50, p_cem // 5), iterations=3, **bounds),
+         TARGET_MS),
+        ("icem", icem, ICEMConfig(population=p_icem, iterations=3, **bounds), None),
+        ("mppi", mppi, MPPIConfig(population=p_mppi, iterations=1, **bounds), None),
+    ]
+    rows = []
+    for name, fn, cfg, target in planners:
+
+        def make_act(fn: Callable[..., Any] = fn, cfg: Any = cfg) -> Act:
+            gen = torch.Generator().manual_seed(0)
+
+            def planner(x: Tensor, U0: Tensor) -> Any:
+                return fn(sw.dynamics, sw.cost, x, U0, cfg, generator=gen)
+
+            return MPC(planner, 1, MPCConfig(horizon=HORIZON), -U_MAX, U_MAX, sw.state_diff).act
+
+        stats = _episodes(make_act, sw, steps, opts.episodes)
+        row: Row = {"planner": name, "population": cfg.population, "iterations": cfg.iterations,
+                    "horizon": HORIZON, **stats}
+        if target is not None:
+            row.update(target_median_ms=target, meets_target=stats["median_ms"] <= target)
+        rows.append(row)
+    return rows
+
+
+def _linear_fit(x: Sequence[float], y: Sequence[float]) -> tuple[float, float, float]:
+    """Least-squares ``y = intercept + slope x``; returns ``(slope, intercept, R^2)``."""
+    import numpy as np
+
+    xa, ya = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    slope, intercept = np.polyfit(xa, ya, 1)
+    ss_res = float(((ya - (intercept + slope * xa)) ** 2).sum())
+    ss_tot = float(((ya - ya.mean()) ** 2).sum())
+    return float(slope), float(intercept), 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0
+
+
+def _ms_per_iteration(
+    dynamics: Callable[..., Any], cost: Callable[..., Any], x0: Tensor, U0: Tensor, cfg: Any, repeats: int
+) -> tuple[float, int]:
+    """Median wall time of one ``ilqr`` call divided by the iterations it ran (ms), and those."""
+    from mbrl_agents.control import ilqr
+
+    iterations = ilqr(dynamics, cost, x0, U0, config=cfg).iterations  # also the warm-up
+    t = _median_time(lambda: ilqr(dynamics, cost, x0, U0, config=cfg), repeats, warmup=False)
+    return 1e3 * t / iterations, iterations
+
+
+def _plot(path: Path, x: list[float], y: list[float], xlabel: str, title: str, fit: str | None,
+          loglog: bool) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot(x, y, "o-", label="measured")
+    if fit is not None:
+        slope, intercept = np.polyfit(x, y, 1)
+        xs = np.linspace(min(x), max(x), 50)
+        ax.plot(xs, intercept + slope * xs, "--", label=fit)
+    if loglog:
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("ms per iteration")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def bench_ilqr_scaling(opts: Opts) -> list[Row]:
+    """iLQR time per iteration vs horizon (pendulum) and vs state dimension (random LQ systems).
+
+    Horizon sweep: the swing-up from hanging, zero initial actions, torque box. State-dimension
+    sweep: ``x' = A x + B u`` with ``A`` Gaussian scaled to spectral radius 0.95, ``B`` Gaussian
+    over ``sqrt(n)``, ``m = max(1, n // 4)``, cost ``|x|^2 + 0.1 |u|^2``, no action bounds, horizon
+    30, seeded per ``n``. Fixed iterations (tolerance 1e-300, ``final_gains=False``); the time of
+    one call, initial rollout included, is divided by the iterations run. An LQ problem is solved
+    exactly in the first iteration, so later ones may be cut short by the expected-improvement
+    test; every iteration still costs one linearisation, backward pass and line search. Writes
+    ``ilqr_vs_horizon.png`` (with the linear fit) and ``ilqr_vs_state_dim.png`` (log-log).
+    """
+    import torch
+
+    from mbrl_agents.control import ILQRConfig
+
+    sw = swing_up()
+    iterations = opts.size(5, 2)
+    horizons = opts.size([10, 20, 50, 100, 200], [10, 20, 40])
+    dims = opts.size([2, 4, 8, 16, 32, 64], [2, 4, 8])
+    rows: list[Row] = []
+    cfg = ILQRConfig(u_min=-U_MAX, u_max=U_MAX, max_iterations=iterations, tol=TINY_TOL, final_gains=False)
+    h_ms = []
+    for T in horizons:
+        U0 = torch.zeros(T, 1, dtype=torch.float64)
+        ms, run = _ms_per_iteration(sw.dynamics, sw.cost, sw.hanging, U0, cfg, opts.repeats)
+        h_ms.append(ms)
+        rows.append({"sweep": "horizon", "system": "pendulum", "T": T, "n": 2, "m": 1,
+                     "iterations": run, "ms_per_iteration": ms, "us_per_iteration_step": 1e3 * ms / T})
+    slope, intercept, r2 = _linear_fit(horizons, h_ms)
+    rows.append({"sweep": "horizon_fit", "model": "ms = intercept + slope * T", "slope_ms_per_step": slope,
+                 "intercept_ms": intercept, "r2": r2})
+
+    cfg = ILQRConfig(max_iterations=iterations, tol=TINY_TOL, final_gains=False)
+    n_ms = []
+    for n in dims:
+        m = max(1, n // 4)
+        gen = torch.Generator().manual_seed(n)
+        A0 = torch.randn(n, n, generator=gen, dtype=torch.float64)
+        A = 0.95 * A0 / torch.linalg.eigvals(A0).abs().max()
+        B = torch.randn(n, m, generator=gen, dtype=torch.float64) / math.sqrt(n)
+        x0 = torch.randn(n, generator=gen, dtype=torch.float64)
+
+        def lq_dynamics(x: Tensor, u: Tensor, A: Tensor = A, B: Tensor = B) -> Tensor:
+            return x @ A.T + u @ B.T
+
+        def lq_cost(x: Tensor, u: Tensor) -> Tensor:
+            return (x**2).sum(-1) + 0.1 * (u**2).sum(-1)
+
+        U0 = torch.zeros(HORIZON, m, dtype=torch.float64)
+        ms, run = _ms_per_iteration(lq_dynamics, lq_cost, x0, U0, cfg, opts.repeats)
+        n_ms.append(ms)
+        rows.append({"sweep": "state_dim", "system": "random LQ", "T": HORIZON, "n": n, "m": m,
+                     "iterations": run, "ms_per_iteration": ms})
+    big = [i for i, n in enumerate(dims) if n >= 8]
+    idx = big if len(big) >= 2 else list(range(len(dims)))
+    exponent, _, r2_log = _linear_fit([math.log(dims[i]) for i in idx], [math.log(n_ms[i]) for i in idx])
+    rows.append({"sweep": "state_dim_fit", "model": "log ms = c + exponent * log n",
+                 "fit_n": ",".join(str(dims[i]) for i in idx), "exponent": exponent, "r2": r2_log})
+
+    _plot(opts.out / "ilqr_vs_horizon.png", horizons, h_ms, "horizon T (steps)",
+          f"iLQR on the pendulum swing-up (n=2, m=1), {iterations} iterations",
+          f"fit {intercept:.2f} + {slope:.3f} T ms (R^2 = {r2:.3f})", loglog=False)
+    _plot(opts.out / "ilqr_vs_state_dim.png", dims, n_ms, "state dimension n (m = max(1, n/4))",
+          f"iLQR on random LQ systems, T={HORIZON}", None, loglog=True)
+    return rows
+
+
+def _peer_pytorch_mppi(opts: Opts, sw: SwingUp) -> list[Row]:
+    """pytorch-mppi's ``MPPI`` vs our ``mppi`` in MPC on the swing-up, at equal samples."""
+    import torch
+
+    from mbrl_agents.control import MPPIConfig, mppi
+    from mbrl_agents.control.mpc import MPC, MPCConfig
+
+    try:
+        from pytorch_mppi import MPPI
+    except ImportError:
+        return [{"peer": "pytorch-mppi", "status": INSTALL_HINT}]
+
+    steps, K = opts.size(EPISODE_STEPS, 10), opts.size(1000, 100)
+    version = _version("pytorch-mppi")
+    rows: list[Row] = []
+    for lam in (1.0, 0.1):
+
+        def make_theirs(lam: float = lam) -> Act:
+            torch.manual_seed(0)  # pytorch-mppi draws its noise from torch's global generator
+            ctrl = MPPI(
+                sw.dynamics, sw.cost, 2, torch.tensor([[1.0]], dtype=torch.float64), num_samples=K,
+                horizon=HORIZON, lambda_=lam, u_min=torch.tensor([-U_MAX], dtype=torch.float64),
+                u_max=torch.tensor([U_MAX], dtype=torch.float64),
+                U_init=torch.zeros(HORIZON, 1, dtype=torch.float64),
+            )
+            return ctrl.command
+
+        def make_ours(lam: float = lam) -> Act:
+            gen = torch.Generator().manual_seed(0)
+            cfg = MPPIConfig(
+                population=K, iterations=1, noise_sigma=1.0, lambda_=lam, u_min=-U_MAX, u_max=U_MAX
+            )
+
+            def planner(x: Tensor, U0: Tensor) -> Any:
+                return mppi(sw.dynamics, sw.cost, x, U0, cfg, generator=gen)
+
+            return MPC(planner, 1, MPCConfig(horizon=HORIZON), -U_MAX, U_MAX, sw.state_diff).act
+
+        common = {"K": K, "T": HORIZON, "noise_sigma": 1.0, "lambda": lam}
+        rows.append({"peer": "pytorch-mppi", "version": version, "planner": "pytorch_mppi.MPPI", **common,
+                     **_episodes(make_theirs, sw, steps, opts.episodes), "status": "ok",
+                     "note": "cost on the state after each step, plus its lambda * U^T Sigma^-1 eps "
+                             "control-cost term; plan shifted before each decision"})
+        rows.append({"peer": "mbrl_agents (ours)", "planner": "mbrl_agents.control.mppi", **common,
+                     **_episodes(make_ours, sw, steps, opts.episodes), "status": "ok"})
+    return rows
+
+
+def _peer_mpc_pytorch(opts: Opts, sw: SwingUp) -> list[Row]:
+    """mpc.pytorch's box-DDP vs our iLQR on one open-loop swing-up: time to reach our cost.
+
+    Both minimise ``sum_{t<T} c(x_t, u_t) + c_x(x_T)`` from hanging with zero initial actions:
+    mpc.pytorch's horizon counts states, so it gets ``T + 1`` steps whose last action only adds
+    ``0.2 u^2`` (optimal at 0), which is our problem with the state part of the cost at ``x_T``.
+    Every plan is scored by rolling its first ``T`` actions out with our code. Target: our
+    converged cost (tolerance 1e-9) plus 0.1 %; our time is that of a call with just enough
+    iterations, theirs that of the smallest ``lqr_iter`` (from ours upwards, x1.5 per try) that
+    gets there.
+    """
+    import torch
+
+    from mbrl_agents.control import ILQRConfig, ilqr, linearize, rollout, trajectory_cost
+
+    try:
+        from mpc import mpc as mpc_lib
+    except ImportError:
+        return [{"peer": "mpc", "status": "not installed: pip install --no-deps mpc (see setup.cfg [bench])"}]
+
+    T = opts.size(100, 20)
+    x0 = sw.hanging
+    U0 = torch.zeros(T, 1, dtype=torch.float64)
+    repeats = opts.episodes  # at most 3: one mpc.pytorch solve takes seconds
+
+    def score(U: Tensor) -> float:
+        return float(trajectory_cost(sw.cost, rollout(sw.dynamics, x0, U), U, sw.final_cost))
+
+    def ours(iterations: int, tol: float) -> Any:
+        cfg = ILQRConfig(u_min=-U_MAX, u_max=U_MAX, max_iterations=iterations, tol=tol)
+        return ilqr(sw.dynamics, sw.cost, x0, U0, config=cfg, final_cost=sw.final_cost)
+
+    ref = ours(opts.size(300, 50), 1e-9)
+    j_ref = float(ref.cost)
+    target = j_ref + 1e-3 * abs(j_ref)
+    history = [float(h) for h in ref.info["cost_history"]]
+    k_ours = max(1, next(i for i, h in enumerate(history) if h <= target))
+    t_ours = _median_time(lambda: ours(k_ours, 1e-9), opts.repeats)
+    rows: list[Row] = [{
+        "peer": "mbrl_agents (ours)", "planner": "mbrl_agents.control.ilqr", "T": T,
+        "iterations": k_ours, "time_s": t_ours, "cost": score(ours(k_ours, 1e-9).U),
+        "converged_cost": j_ref, "converged_iterations": ref.iterations, "target_cost": target,
+        "status": "ok",
+    }]
+
+    class Dynamics(torch.nn.Module):
+        """The pendulum in mpc.pytorch's form, with batched Jacobians for ``GradMethods.ANALYTIC``."""
+
+        def forward(self, x: Tensor, u: Tensor) -> Tensor:
+            return sw.dynamics(x, u)
+
+        def grad_input(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+            lin = linearize(sw.dynamics, x.detach(), u.detach())
+            return lin.A, lin.B
+
+    class Cost(torch.nn.Module):
+        """Our step cost of ``tau = [x, u]``."""
+
+        def forward(self, tau: Tensor) -> Tensor:
+            return sw.cost(tau[..., :2], tau[..., 2:])
+
+    def theirs(lqr_iter: int, method: Any) -> float:
+        ctrl = mpc_lib.MPC(
+            2, 1, T + 1, u_lower=-U_MAX, u_upper=U_MAX, lqr_iter=lqr_iter, grad_method=method,
+            exit_unconverged=False, detach_unconverged=False, backprop=False, verbose=-1, n_batch=1,
+            u_init=torch.zeros(T + 1, 1, 1, dtype=torch.float64),
+        )
+        _, U, _ = ctrl(x0[None], Cost(), Dynamics())
+        return score(U[:T, 0, :].detach())
+
+    version = _version("mpc")
+    for method_name, what in (("AUTO_DIFF", "autograd per time step (their default path)"),
+                              ("ANALYTIC", "grad_input = our batched autograd Jacobians")):
+        try:
+            method = getattr(mpc_lib.GradMethods, method_name)
+            lqr_iter, cap = k_ours, opts.size(3 * k_ours + 10, 2 * k_ours)
+            while True:
+                cost, first = _timed(theirs, lqr_iter, method)
+                if cost <= target or lqr_iter >= cap:
+                    break
+                lqr_iter = min(cap, math.ceil(1.5 * lqr_iter))
+            t = statistics.median([first] + [_timed(theirs, lqr_iter, method)[1] for _ in range(repeats - 1)])
+            rows.append({
+                "peer": "mpc", "version": version, "planner": "mpc.MPC (box-DDP)", "grad_method": method_name,
+                "derivatives": what, "T": T + 1, "lqr_iter": lqr_iter, "time_s": t, "cost": cost,
+                "target_cost": target, "reached_target": cost <= target, "time_vs_ours": t / t_ours,
+                "status": "ok",
+            })
+        except Exception as exc:  # a peer that breaks on this torch is a result, not a crash
+            rows.append({"peer": "mpc", "version": version, "grad_method": method_name,
+                         "status": f"error: {type(exc).__name__}: {exc}"})
+    return rows
+
+
+def bench_peers(opts: Opts) -> list[Row]:
+    """Optional peers next to our planners (each row says when a peer is not installed)."""
+    sw = swing_up()
+    return _peer_pytorch_mppi(opts, sw) + _peer_mpc_pytorch(opts, sw)
+
+
+SECTIONS: dict[str, Callable[[Opts], list[Row]]] = {
+    "envs": bench_envs,
+    "ilqr_mpc": bench_ilqr_mpc,
+    "ilqr_batch": bench_ilqr_batch,
+    "cem_mpc": bench_cem_mpc,
+    "ilqr_scaling": bench_ilqr_scaling,
+    "peers": bench_peers,
+}
+
+
+def _cell(key: str, value: Any) -> str:
+    if isinstance(value, float):
+        return f"{key}={value:.4g}"
+    return f"{key}={value}"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--only", nargs="*", choices=sorted(SECTIONS), default=None)
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=None, help="timed repeats (default 5; 1 with --quick)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--quick", action="store_true", help="shrink every size (smoke test, < 60 s)")
     p.add_argument("--out", default=str(ROOT / "results" / "bench"))
-    args = p.parse_args()
+    args = p.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", str(args.threads))
     import torch
 
     torch.set_num_threads(args.threads)
+    repeats = args.repeats if args.repeats is not None else (1 if args.quick else 5)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for name in args.only or sorted(SECTIONS):
-        rows = SECTIONS[name](args.repeats)
-        record = {"section": name, "machine": _machine(args.threads), "repeats": args.repeats, "rows": rows}
+    opts = Opts(repeats=max(1, repeats), quick=args.quick, out=out)
+    for name in args.only or list(SECTIONS):
+        start = time.perf_counter()
+        rows = SECTIONS[name](opts)
+        record = {"section": name, "machine": _machine(args.threads), "repeats": opts.repeats,
+                  "quick": opts.quick, "seconds": time.perf_counter() - start, "rows": rows}
         (out / f"{name}.json").write_text(json.dumps(record, indent=2) + "\n")
-        print(f"## {name}  (torch threads {torch.get_num_threads()}, {os.cpu_count()} cores)")
+        print(f"## {name}  (torch threads {torch.get_num_threads()}, {os.cpu_count()} cores, "
+              f"{record['seconds']:.1f} s)")
         for row in rows:
-            cells = (f"{k}={v:.0f}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items())
-            print("  " + "  ".join(cells))
+            print("  " + "  ".join(_cell(k, v) for k, v in row.items()))
     return 0
 
 

@@ -166,6 +166,7 @@ def test_custom_system() -> None:
         (dict(A=np.eye(2), B=np.ones((2, 1)), Q=np.array([[1.0, 2.0], [0.0, 1.0]])), "symmetric"),
         (dict(A=np.eye(2)), "B must be given"),
         (dict(noise_std=-1.0), "noise_std"),
+        (dict(render_mode="human"), "render_mode"),
         (dict(A=[[np.nan]], B=[[1.0]]), "finite"),
     ],
 )
@@ -180,3 +181,15 @@ def test_bad_actions_raise(action: np.ndarray) -> None:
     env.reset(seed=0)
     with pytest.raises(ValueError, match="shape|finite"):
         env.step(action)
+
+
+def test_render_and_sb3_vec_env() -> None:
+    from stable_baselines3.common.env_util import make_vec_env
+
+    venv = make_vec_env(ENV_ID, n_envs=2, seed=0)  # SB3 asks for render_mode="rgb_array"
+    venv.reset()
+    venv.step(np.ones((2, 2)))
+    frame = gym.make(ENV_ID, render_mode="rgb_array")
+    frame.reset(seed=0)
+    img = frame.render()
+    assert img.shape == (256, 256, 3) and img.dtype == np.uint8 and (img != 255).any()

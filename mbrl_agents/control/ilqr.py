@@ -136,6 +136,13 @@ def box_qp(
         x = torch.clamp(-g[..., 0] / safe, lower[..., 0], upper[..., 0])[..., None]
         free = (x > lower) & (x < upper)
         return x, free, ok
+    # fast path, the common case in MPC: the unconstrained Newton step is inside the box
+    L0, info0 = torch.linalg.cholesky_ex(H)
+    ok0 = info0 == 0
+    x_free = -torch.cholesky_solve(g[..., None], torch.where(ok0[..., None, None], L0, eye))[..., 0]
+    inside = ((x_free > lower) & (x_free < upper)).all(-1) & ok0
+    if bool(inside.all()):
+        return x_free, torch.ones_like(g, dtype=torch.bool), ok0
     x = torch.clamp(torch.zeros_like(g), lower, upper)
     steps = 0.5 ** torch.arange(12, dtype=g.dtype, device=g.device)
     ok = torch.ones(g.shape[:-1], dtype=torch.bool, device=g.device)
