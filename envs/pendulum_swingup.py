@@ -17,6 +17,7 @@ from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
+import torch
 from gymnasium import spaces
 
 from envs._common import Array, EnvModel, ops, validate_action
@@ -99,10 +100,29 @@ def dynamics(state: Array, action: Array, params: PendulumParams = PendulumParam
     Returns:
         ``(..., 2)`` next states (``phi`` not wrapped).
     """
-    phi, phi_dot = state[..., 0], state[..., 1]
     acc = angular_acceleration(state, action, params)
-    dt = params.dt
-    return ops(state).stack((phi + dt * phi_dot + 0.5 * dt * dt * acc, phi_dot + dt * acc))
+    # [phi + dt phi_dot, phi_dot] + phi_ddot [dt^2 / 2, dt]: one matmul and one multiply-add,
+    # since planners call this T times per rollout and per-op overhead dominates at this size
+    M, v = _taylor_matrices(state, params.dt)
+    if isinstance(state, torch.Tensor):
+        return torch.addcmul(state @ M, acc[..., None], v)
+    return state @ M + acc[..., None] * v
+
+
+_TAYLOR_CACHE: dict[tuple[object, ...], tuple[Any, Any]] = {}
+
+
+def _taylor_matrices(like: Array, dt: float) -> tuple[Any, Any]:
+    """``M (2, 2)`` and ``v (2,)`` of the Taylor step, as numpy or cached torch constants."""
+    M = np.array([[1.0, 0.0], [dt, 1.0]])
+    v = np.array([0.5 * dt * dt, dt])
+    if not isinstance(like, torch.Tensor):
+        return M, v
+    key = (like.dtype, like.device, dt)
+    if key not in _TAYLOR_CACHE:
+        _TAYLOR_CACHE[key] = (torch.tensor(M, dtype=like.dtype, device=like.device),
+                              torch.tensor(v, dtype=like.dtype, device=like.device))
+    return _TAYLOR_CACHE[key]
 
 
 def reward_terms(state: Array, action: Array, params: PendulumParams = PendulumParams()) -> dict[str, Array]:

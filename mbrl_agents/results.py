@@ -15,6 +15,9 @@ from typing import Any
 
 import numpy as np
 
+#: Files that ``scripts/compare.py report`` writes next to the summaries (not summaries themselves).
+REPORT_FILES = frozenset({"normalisation.json"})
+
 REQUIRED_KEYS = (
     "algo", "env", "seed", "total_timesteps", "wall_time_s", "eval", "final_return_mean",
     "final_return_std",
@@ -29,6 +32,8 @@ def load_summaries(folder: str | Path) -> list[dict[str, Any]]:
     """
     out = []
     for path in sorted(Path(folder).glob("*.json")):
+        if path.name in REPORT_FILES:
+            continue
         data = json.loads(path.read_text())
         missing = [k for k in REQUIRED_KEYS if k not in data]
         if missing:
@@ -144,6 +149,37 @@ def plot_curves(
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def score_references(summaries: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The ends of the normalised score per env, from ``random`` and ``*-oracle`` runs.
+
+    ``R_random`` is the median final return of the ``random`` runs, ``R_oracle`` the best median
+    among the oracles; ``score = (R - R_random) / (R_oracle - R_random)``.
+
+    Returns:
+        ``{env: {"random": R_random, "oracle": R_oracle, "oracle_algo": name, "oracles": {...}}}``
+        for every env that has both.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    by_env: dict[str, dict[str, float]] = defaultdict(dict)
+    for (algo, env), runs in group(summaries).items():
+        by_env[env][algo] = float(np.median([r["final_return_mean"] for r in runs]))
+    for env, medians in sorted(by_env.items()):
+        oracles = {a: v for a, v in medians.items() if a.endswith("-oracle")}
+        if "random" in medians and oracles:
+            best = max(oracles, key=lambda a: oracles[a])
+            out[env] = {"random": medians["random"], "oracle": oracles[best], "oracle_algo": best,
+                        "oracles": oracles}
+    return out
+
+
+def normalised_score(ret: float, reference: Mapping[str, Any]) -> float:
+    """``(R - R_random) / (R_oracle - R_random)`` for one env's :func:`score_references` entry."""
+    span = reference["oracle"] - reference["random"]
+    if span <= 0:
+        raise ValueError(f"the oracle ({reference['oracle']}) does not beat random ({reference['random']})")
+    return (ret - reference["random"]) / span
 
 
 def replace_between_markers(text: str, name: str, body: str) -> str:

@@ -12,8 +12,10 @@ from mbrl_agents.results import (
     first_crossing,
     load_summaries,
     markdown_table,
+    normalised_score,
     plot_curves,
     replace_between_markers,
+    score_references,
 )
 
 
@@ -33,6 +35,7 @@ def test_table_csv_and_plot(tmp_path: Path) -> None:
     runs = [_summary("sac", "Pendulum-v1", s, [-1000.0, -500.0 + 200 * s, -180.0]) for s in range(3)]
     for r in runs:
         (tmp_path / f"sac_s{r['seed']}.json").write_text(json.dumps(r))
+    (tmp_path / "normalisation.json").write_text("{}")  # written by the report: not a summary
     loaded = load_summaries(tmp_path)
     assert [r["seed"] for r in loaded] == [0, 1, 2]
     table = markdown_table(loaded, {"Pendulum-v1": -200.0})
@@ -55,3 +58,17 @@ def test_replace_between_markers() -> None:
         "a\n<!-- results:b:start -->\nnew\n<!-- results:b:end -->\nz\n")
     with pytest.raises(ValueError, match="not found"):
         replace_between_markers("nothing", "results:b", "x")
+
+
+def test_score_references_and_normalised_score() -> None:
+    runs = [_summary("random", "E", s, [-1000.0 - s]) for s in range(3)]
+    runs += [_summary("ilqr-oracle", "E", s, [-200.0]) for s in range(3)]
+    runs += [_summary("cem-oracle", "E", s, [-300.0]) for s in range(3)]
+    runs += [_summary("sac", "F", 0, [-5.0])]
+    refs = score_references(runs)
+    assert set(refs) == {"E"}
+    assert refs["E"]["random"] == -1001.0 and refs["E"]["oracle"] == -200.0
+    assert refs["E"]["oracle_algo"] == "ilqr-oracle"
+    assert normalised_score(-200.0, refs["E"]) == 1.0 and normalised_score(-1001.0, refs["E"]) == 0.0
+    with pytest.raises(ValueError, match="does not beat random"):
+        normalised_score(0.0, {"random": 0.0, "oracle": -1.0})
