@@ -21,7 +21,7 @@ $(STAMP): requirements.txt setup.cfg pyproject.toml
 	$(PY) -m pip check
 	touch $(STAMP)
 
-# A short SAC run on the lecture's swing-up (about 4 minutes on 2 cores).
+# A short SAC run on the lecture's swing-up (8,000 steps: about 3 minutes on 2 cores).
 train: $(STAMP)
 	$(PY) scripts/train.py --algo sac --env mbrl/PendulumSwingUp-v0 --total-timesteps 8000 \
 		--eval-freq 2000 --seed 0 --tensorboard-log runs --json-summary runs/last_summary.json

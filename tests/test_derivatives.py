@@ -88,3 +88,11 @@ def test_linear_cost_has_zero_hessian() -> None:
 def test_unknown_method() -> None:
     with pytest.raises(ValueError, match="autograd, func, fd"):
         linearize(dynamics, torch.zeros(1, 2), torch.zeros(1, 1), method="magic")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("method", ["autograd", "func", "fd"])
+def test_float32_stays_float32(method: str) -> None:
+    X, U = torch.zeros(4, 2), torch.zeros(4, 1)
+    lin = linearize(dynamics, X, U, method=method)  # type: ignore[arg-type]
+    q = quadratize(_cost, X, U, method=method)  # type: ignore[arg-type]
+    assert lin.A.dtype == lin.B.dtype == q.l_xx.dtype == q.l_u.dtype == torch.float32

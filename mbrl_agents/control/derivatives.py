@@ -99,7 +99,8 @@ def linearize(
             rows = [torch.autograd.grad(out[:, i].sum(), zz, retain_graph=i < n - 1)[0] for i in range(n)]
         J = torch.stack(rows, dim=-2)  # (N, n, n+m)
     elif method == "func":
-        J = vmap(jacfwd(f))(z)
+        # cast back: under vmap(jacfwd), 0-dim tensor * Python float promotes to float64 in torch 2.13
+        J = vmap(jacfwd(f))(z).to(z.dtype)
     elif method == "fd":
         J = _central_differences(f, z, eps or _fd_step(z.dtype))
     else:
@@ -180,6 +181,7 @@ def _grad_hess(
             return gr, gr
 
         H, g = vmap(jacfwd(grad_aux, has_aux=True))(z)
+        H, g = H.to(z.dtype), g.to(z.dtype)
         return g, 0.5 * (H + H.transpose(-1, -2))
     if method == "fd":
         step = eps or (1e-4 if z.dtype == torch.float64 else 3e-2)
