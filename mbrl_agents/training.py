@@ -153,7 +153,11 @@ def prepare(config: TrainConfig) -> PreparedRun:
         raise ConfigError(str(err.args[0])) from None
     check_env_id(config.env)
     raw = {**default_hyperparams(spec, config.env), **dict(config.hyperparams)}
-    probe = gym.make(config.env, **dict(config.env_kwargs))
+    try:
+        probe = gym.make(config.env, **dict(config.env_kwargs))
+    except (TypeError, ValueError) as err:  # a bad --env-kwargs value or name
+        kwargs_text = dict(config.env_kwargs)
+        raise ConfigError(f"cannot make {config.env} with env_kwargs {kwargs_text}: {err}") from None
     if not isinstance(probe.action_space, gym.spaces.Box):
         probe.close()
         raise ConfigError(f"{config.env} has a {type(probe.action_space).__name__} action space; "
@@ -185,9 +189,9 @@ def prepare(config: TrainConfig) -> PreparedRun:
         model = spec.cls(policy, env, **common, **kwargs)
     else:
         # model-based agents take the env first (no SB3 policy argument)
-        model = spec.cls(env, **common, **kwargs)  # type: ignore[arg-type]
+        model = spec.cls(env, **common, **kwargs)
     resolved = {
-        **{k: v for k, v in dataclasses.asdict(config).items()},
+        **dataclasses.asdict(config),
         "total_timesteps": total,
         "n_envs": n_envs,
         "resolved_hyperparams": raw,

@@ -111,6 +111,8 @@ def test_bad_config_is_one_line_and_exit_code_2(tmp_path: Path) -> None:
         (["--hyperparams", "noise_type=pink"], "unknown noise_type"),
         (["--env", "CartPole-v1"], "Discrete action space"),
         (["--total-timesteps", "-5"], "total_timesteps must be >= 0"),
+        (["--env-kwargs", "obs=pixels"], "cannot make mbrl/PendulumSwingUp-v0 with env_kwargs"),
+        (["--env-kwargs", "mass=2"], "cannot make mbrl/PendulumSwingUp-v0"),
     ],
 )
 def test_bad_config_in_process(argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
