@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
 
 import mbrl_agents  # noqa: F401  - registers mbrl/ envs
 from envs.gym_models import env_model
@@ -49,8 +50,8 @@ def test_env_without_model_is_a_clear_error() -> None:
 
 def test_ilqr_oracle_predicts_like_sb3_and_swings_up() -> None:
     # 120 of the 200 steps: the swing-up takes about 70, and the suite stays quick
-    agent = ILQROracle(gym.make("mbrl/PendulumSwingUp-v0", max_episode_steps=120), horizon=30,
-                       max_iterations=1)
+    env = Monitor(gym.make("mbrl/PendulumSwingUp-v0", max_episode_steps=120))
+    agent = ILQROracle(env, horizon=30, max_iterations=1)
     agent.get_env().seed(0)
     mean, std = evaluate_policy(agent, agent.get_env(), n_eval_episodes=1, deterministic=True)
     assert mean > -800  # random: about -1,150 over 120 steps

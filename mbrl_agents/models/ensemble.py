@@ -1,0 +1,452 @@
+"""Probabilistic ensemble of Gaussian MLPs (PETS, Chua et al. 2018), all members in one batched op.
+
+Notation: ``x (..., n)`` states, ``u (..., m)`` actions, ``E`` members, ``d`` the input width of
+:class:`~mbrl_agents.models.base.IOTransform`. Every member maps normalised inputs ``z (d,)`` to a
+Gaussian ``N(mu, diag(exp(logvar)))`` over the normalised delta target; the weights of layer ``l``
+are stacked as ``W_l (E, d_l, d_l+1)`` and evaluated with one :func:`torch.baddbmm` for all members.
+
+The log-variance head is softly bounded by learned ``max_logvar`` / ``min_logvar`` (softplus), and
+the loss adds PETS' regulariser ``0.01 (sum max_logvar - sum min_logvar)``. The next-state mean of a
+member is ``x + delta``; in angle dims it is not wrapped into ``[-pi, pi)`` (compare states with
+:meth:`IOTransform.delta`, which wraps), so it stays smooth for Jacobians.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any, Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mbrl_agents.models.base import IOTransform
+from mbrl_agents.models.data import DataError, Transitions
+
+Propagation = Literal["ts1", "tsinf", "mean"]
+PROPAGATIONS: tuple[str, ...] = ("ts1", "tsinf", "mean")
+_ACTIVATIONS: dict[str, Callable[[Tensor], Tensor]] = {
+    "silu": F.silu, "relu": F.relu, "tanh": torch.tanh, "elu": F.elu}
+
+
+@dataclass(frozen=True)
+class EnsembleConfig:
+    """Architecture, training and propagation settings of :class:`GaussianEnsemble`."""
+
+    members: int = 5
+    """E, the number of networks."""
+    hidden: tuple[int, ...] = (200, 200, 200, 200)
+    """Widths of the hidden layers."""
+    activation: str = "silu"
+    """Hidden activation: ``"silu"``, ``"relu"``, ``"tanh"`` or ``"elu"``."""
+    learning_rate: float = 1e-3
+    """Adam step size."""
+    weight_decay: float = 5e-5
+    """L2 weight decay on the layer weights (not on biases or the log-variance bounds)."""
+    batch_size: int = 256
+    """Transitions per member per gradient step."""
+    epochs: int = 100
+    """Maximum number of passes over the training data."""
+    holdout_fraction: float = 0.1
+    """Fraction of the transitions held out for early stopping, elite selection and metrics."""
+    patience: int = 5
+    """Epochs without held-out improvement of any member before training stops."""
+    max_logvar_init: float = 0.5
+    """Initial learned upper soft bound of the log-variance (of normalised delta targets)."""
+    min_logvar_init: float = -10.0
+    """Initial learned lower soft bound; lower it for (nearly) deterministic systems, whose
+    residuals can be far below ``exp(-10)`` times the delta variance."""
+    bootstrap: bool = True
+    """Each member trains on its own bootstrap resample; else all on the data, shuffled per member."""
+    num_elites: int | None = None
+    """Members with the lowest held-out MSE used by predict/sample; None for all E."""
+    propagation: Propagation = "ts1"
+    """:meth:`GaussianEnsemble.sample`: ``"ts1"`` (random elite per row and call), ``"tsinf"``
+    (member fixed per particle) or ``"mean"`` (the moment-matched Gaussian over elites)."""
+    angle_dims: tuple[int, ...] = ()
+    """State dims that are angles (radians): sin/cos features, wrapped deltas."""
+    seed: int = 0
+    """Seeds the initial weights, the held-out split, the bootstrap and the shuffling."""
+    device: str = "auto"
+    """Torch device of the networks; ``"auto"`` picks CUDA when available."""
+
+    def __post_init__(self) -> None:
+        if self.members < 1 or any(h < 1 for h in self.hidden):
+            raise ValueError(f"members and hidden widths must be >= 1, got {self.members}, {self.hidden}")
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(f"unknown activation {self.activation!r}; valid: {', '.join(_ACTIVATIONS)}")
+        if self.propagation not in PROPAGATIONS:
+            raise ValueError(f"unknown propagation {self.propagation!r}; valid: {', '.join(PROPAGATIONS)}")
+        if not 0 < self.holdout_fraction < 1:
+            raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
+        if self.num_elites is not None and not 1 <= self.num_elites <= self.members:
+            raise ValueError(f"num_elites must be in [1, members={self.members}], got {self.num_elites}")
+        if self.batch_size < 1 or self.epochs < 1 or self.patience < 1:
+            raise ValueError("batch_size, epochs and patience must be >= 1")
+        if not self.min_logvar_init < self.max_logvar_init:
+            raise ValueError("min_logvar_init must be below max_logvar_init")
+        if self.learning_rate <= 0 or self.weight_decay < 0:
+            raise ValueError("learning_rate must be > 0 and weight_decay >= 0")
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "angle_dims", tuple(int(d) for d in self.angle_dims))
+
+
+class _EnsembleMLP(nn.Module):
+    """E MLPs with stacked weights ``W_l (E, d_l, d_l+1)``, biases ``b_l (E, 1, d_l+1)``."""
+
+    def __init__(self, members: int, widths: list[int], n_out: int, activation: str,
+                 logvar_bounds: tuple[float, float], generator: torch.Generator) -> None:
+        super().__init__()
+        self.act: Callable[[Tensor], Tensor] = _ACTIVATIONS[activation]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        dims = widths + [2 * n_out]
+        for d_in, d_out in zip(dims[:-1], dims[1:], strict=True):
+            w = torch.empty(members, d_in, d_out)
+            # PETS' initialisation: truncated normal with std 1 / (2 sqrt(d_in))
+            std = 1.0 / (2.0 * math.sqrt(d_in))
+            with torch.no_grad():
+                w.normal_(0.0, std, generator=generator)
+                w.clamp_(-2 * std, 2 * std)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.zeros(members, 1, d_out)))
+        self.max_logvar = nn.Parameter(torch.full((members, 1, n_out), float(logvar_bounds[1])))
+        self.min_logvar = nn.Parameter(torch.full((members, 1, n_out), float(logvar_bounds[0])))
+
+    def forward(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        """Normalised-target mean and bounded log-variance.
+
+        Args:
+            z: ``(E, B, d)`` normalised inputs, one batch per member.
+
+        Returns:
+            ``mu (E, B, n)`` and ``logvar (E, B, n)``.
+        """
+        h = z
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = self.act(h)
+        mu, logvar = h.chunk(2, dim=-1)
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return mu, logvar
+
+
+def _gaussian_nll(mu: Tensor, logvar: Tensor, y: Tensor) -> Tensor:
+    """Per-member mean Gaussian NLL (without the constant), ``(E,)``."""
+    return 0.5 * ((y - mu).pow(2) * torch.exp(-logvar) + logvar).mean(dim=(1, 2))
+
+
+class GaussianEnsemble:
+    """PETS' probabilistic ensemble as a :class:`~mbrl_agents.models.base.ForwardModel`.
+
+    Args:
+        state_dim: n.
+        action_dim: m.
+        config: settings; the defaults are PETS' (5 members, 4 x 200 SiLU).
+    """
+
+    def __init__(self, state_dim: int, action_dim: int, config: EnsembleConfig = EnsembleConfig()) -> None:
+        self.n, self.m = int(state_dim), int(action_dim)
+        self.config = config
+        if config.device == "auto":
+            self.device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        else:
+            self.device = torch.device(config.device)
+        self.transform = IOTransform(self.n, self.m, config.angle_dims)
+        self.net = self._build()
+        self.elites = torch.arange(config.members)
+        self.fitted = False
+        self.particle_members: Tensor | None = None
+
+    def _build(self) -> _EnsembleMLP:
+        c = self.config
+        g = torch.Generator().manual_seed(c.seed)
+        widths = [self.transform.input_dim, *c.hidden]
+        bounds = (c.min_logvar_init, c.max_logvar_init)
+        return _EnsembleMLP(c.members, widths, self.n, c.activation, bounds, g).to(self.device)
+
+    @property
+    def members(self) -> int:
+        """E."""
+        return self.config.members
+
+    # ----------------------------------------------------------------------------- training
+
+    def fit(self, data: Transitions) -> dict[str, float]:
+        """Refits all members from their initial weights on ``data``.
+
+        The transform is fitted on all of ``data``; a random ``holdout_fraction`` is held out. Each
+        epoch every member takes one pass over its (bootstrapped or shuffled) training indices;
+        after each epoch the held-out MSE of every member is measured and its best weights kept.
+        Training stops after ``patience`` epochs in which no member improved, or after ``epochs``.
+
+        Returns:
+            ``train_loss`` (last epoch's mean loss per member, normalised NLL without constant),
+            ``holdout_nll`` (mean over elites, per dim, normalised targets, with the constant),
+            ``holdout_mse`` (mean over elites, normalised targets), ``epochs``, ``n_train``,
+            ``n_holdout``, and per state dim ``i`` for the moment-matched elite prediction:
+            ``holdout_rmse_frac_{i}`` (RMSE over the std of the next state's dim ``i``),
+            ``holdout_rmse_delta_frac_{i}`` (RMSE over the std of the delta ``x' - x``) and
+            ``holdout_z_var_{i}`` (variance of ``(x' - mean) / sqrt(var)``; 1 if calibrated).
+
+        Raises:
+            DataError: if the state/action dims differ from the model's, or the data are too few
+                for a held-out split (at least one held-out and two training transitions).
+        """
+        c = self.config
+        if data.state_dim != self.n or data.action_dim != self.m:
+            raise DataError(f"data have n = {data.state_dim}, m = {data.action_dim}; the model was built "
+                            f"for n = {self.n}, m = {self.m}")
+        N = len(data)
+        k = int(round(c.holdout_fraction * N))
+        if k < 1 or N - k < 2:
+            need = max(3, math.ceil(0.5 / c.holdout_fraction))
+            raise DataError(f"the ensemble needs at least {need} transitions for a held-out split with "
+                            f"holdout_fraction={c.holdout_fraction}, got {N}")
+        d64 = data.to(torch.float64)
+        self.transform.fit(d64)
+        g = torch.Generator().manual_seed(c.seed + 1)
+        train, held = d64.split(c.holdout_fraction, generator=g)
+        dev, f32 = self.device, torch.float32
+        Z = self.transform.inputs(train.obs, train.act).to(dev, f32)  # (N_t, d)
+        Y = self.transform.targets(train.obs, train.next_obs).to(dev, f32)  # (N_t, n)
+        Zh = self.transform.inputs(held.obs, held.act).to(dev, f32)
+        Yh = self.transform.targets(held.obs, held.next_obs).to(dev, f32)
+
+        self.net = self._build()
+        net, E, Nt = self.net, c.members, len(train)
+        decay = list(net.weights)
+        other = list(net.biases) + [net.max_logvar, net.min_logvar]
+        opt = torch.optim.Adam([{"params": decay, "weight_decay": c.weight_decay},
+                                {"params": other, "weight_decay": 0.0}], lr=c.learning_rate)
+        if c.bootstrap:
+            base = torch.randint(Nt, (E, Nt), generator=g)
+        else:
+            base = torch.arange(Nt).expand(E, Nt)
+        base = base.to(dev)
+        best_mse = self._holdout_mse(Zh, Yh)
+        best = [p.detach().clone() for p in net.parameters()]
+        bad_epochs, epochs_run, train_loss = 0, 0, float("nan")
+        for _epoch in range(c.epochs):
+            perm = torch.argsort(torch.rand(E, Nt, generator=g), dim=1).to(dev)
+            idx = base.gather(1, perm)
+            total, steps = torch.zeros((), device=dev), 0
+            net.train()
+            for s in range(0, Nt, c.batch_size):
+                bi = idx[:, s:s + c.batch_size]  # (E, b)
+                mu, logvar = net(Z[bi])
+                nll = _gaussian_nll(mu, logvar, Y[bi])  # (E,)
+                loss = nll.sum() + 0.01 * (net.max_logvar.sum() - net.min_logvar.sum())
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                total += nll.detach().mean()
+                steps += 1
+            train_loss = float(total) / steps
+            epochs_run += 1
+            mse = self._holdout_mse(Zh, Yh)
+            improved = mse < best_mse * (1 - 1e-3)
+            if bool(improved.any()):
+                bad_epochs = 0
+                best_mse = torch.where(improved, mse, best_mse)
+                with torch.no_grad():
+                    for b, p in zip(best, net.parameters(), strict=True):
+                        b[improved] = p[improved]
+            else:
+                bad_epochs += 1
+                if bad_epochs >= c.patience:
+                    break
+        with torch.no_grad():
+            for b, p in zip(best, net.parameters(), strict=True):
+                p.copy_(b)
+        net.eval()
+        n_el = c.num_elites or E
+        self.elites = torch.argsort(best_mse.cpu())[:n_el].sort().values
+        self.fitted = True
+        return self._metrics(held, Zh, Yh, d64, train_loss, epochs_run, len(train))
+
+    @torch.no_grad()
+    def _holdout_mse(self, Zh: Tensor, Yh: Tensor) -> Tensor:
+        mu, _ = self.net(Zh.expand(self.members, *Zh.shape))
+        return (mu - Yh).pow(2).mean(dim=(1, 2)).cpu()
+
+    @torch.no_grad()
+    def _metrics(self, held: Transitions, Zh: Tensor, Yh: Tensor, data: Transitions, train_loss: float,
+                 epochs: int, n_train: int) -> dict[str, float]:
+        mu, logvar = self.net(Zh.expand(self.members, *Zh.shape))
+        el = self.elites.to(self.device)
+        mu, logvar = mu[el], logvar[el]
+        nll = 0.5 * ((Yh - mu).pow(2) * torch.exp(-logvar) + logvar + math.log(2 * math.pi))
+        out: dict[str, float] = {
+            "train_loss": train_loss, "holdout_nll": float(nll.mean()),
+            "holdout_mse": float((Yh - mu).pow(2).mean()), "epochs": float(epochs),
+            "n_train": float(n_train), "n_holdout": float(len(held)),
+        }
+        mean, var = self.predict(held.obs, held.act)
+        err = self.transform.delta(mean, held.next_obs)  # wrapped in angle dims
+        rmse = err.pow(2).mean(0).sqrt()
+        state_std = data.next_obs.std(0).clamp_min(1e-12)
+        delta_std = self.transform.delta(data.obs, data.next_obs).std(0).clamp_min(1e-12)
+        z_var = (err / var.sqrt()).var(0)
+        for i in range(self.n):
+            out[f"holdout_rmse_frac_{i}"] = float(rmse[i] / state_std[i])
+            out[f"holdout_rmse_delta_frac_{i}"] = float(rmse[i] / delta_std[i])
+            out[f"holdout_z_var_{i}"] = float(z_var[i])
+        return out
+
+    # ----------------------------------------------------------------------------- prediction
+
+    def _check_fitted(self) -> None:
+        if not self.fitted:
+            raise RuntimeError("GaussianEnsemble is not fitted: call fit(data) or load_state_dict first")
+
+    def _inputs(self, x: Tensor, u: Tensor) -> tuple[Tensor, torch.Size]:
+        """Flat normalised float32 inputs ``(R, d)`` on the network's device, and the batch shape."""
+        z = self.transform.inputs(x, u)
+        batch = z.shape[:-1]
+        return z.reshape(-1, z.shape[-1]).to(self.device, torch.float32), batch
+
+    def _to_state(self, x: Tensor, mu: Tensor, logvar: Tensor) -> tuple[Tensor, Tensor]:
+        """Normalised-target moments (any device, float32) to next-state mean and variance in x's dtype."""
+        mu = mu.to(x.device, x.dtype)
+        var = torch.exp(logvar).to(x.device, x.dtype)
+        return self.transform.next_state(x, mu, var)
+
+    def predict_members(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """Next-state mean and aleatoric variance of every member (elites or not).
+
+        Args:
+            x: ``(..., n)`` states.
+            u: ``(..., m)`` actions (broadcast against ``x``'s batch dims).
+
+        Returns:
+            ``mean (E, ..., n)`` and ``var (E, ..., n)``, in ``x``'s dtype and device; differentiable.
+        """
+        self._check_fitted()
+        z, batch = self._inputs(x, u)
+        mu, logvar = self.net(z.expand(self.members, *z.shape))
+        shape = (self.members, *batch, self.n)
+        return self._to_state(x, mu.reshape(shape), logvar.reshape(shape))
+
+    def predict_decomposed(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The elite mixture's mean, epistemic and aleatoric variance.
+
+        Returns:
+            ``mean (..., n)`` (mean of the elites' means), ``epistemic (..., n)`` (population
+            variance of the elites' means) and ``aleatoric (..., n)`` (mean of the elites'
+            variances); ``predict``'s variance is their sum.
+        """
+        means, vars_ = self.predict_members(x, u)
+        el = self.elites.to(means.device)
+        means, vars_ = means[el], vars_[el]
+        mean = means.mean(0)
+        return mean, (means - mean).pow(2).mean(0), vars_.mean(0)
+
+    def predict(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """Moment-matched elite mixture: mean ``(..., n)``, variance aleatoric + epistemic ``(..., n)``.
+
+        Differentiable w.r.t. ``x`` and ``u``; batched over any leading dims.
+        """
+        mean, epi, alea = self.predict_decomposed(x, u)
+        return mean, epi + alea
+
+    def _predict_rows(self, x: Tensor, u: Tensor, member: Tensor) -> tuple[Tensor, Tensor]:
+        """Each row through its own member only: ``member (...)`` indices, batch shape of ``x``/``u``.
+
+        Rows are grouped by member into a padded ``(E, C, d)`` batch, ``C`` the largest group, so
+        the cost is that of about ``R / E`` rows per member, not ``R``.
+        """
+        z, batch = self._inputs(x, u)
+        idx = member.to(self.device).expand(batch).reshape(-1)
+        order = torch.argsort(idx, stable=True)
+        sidx = idx[order]
+        counts = torch.bincount(idx, minlength=self.members)
+        starts = torch.cumsum(counts, 0) - counts
+        pos = torch.arange(idx.numel(), device=self.device) - starts[sidx]
+        C = int(counts.max()) if idx.numel() else 0
+        padded = z.new_zeros(self.members, C, z.shape[-1]).index_put((sidx, pos), z[order])
+        mu_p, lv_p = self.net(padded)
+        mu = mu_p.new_empty(idx.numel(), self.n).index_put((order,), mu_p[sidx, pos])
+        lv = lv_p.new_empty(idx.numel(), self.n).index_put((order,), lv_p[sidx, pos])
+        return self._to_state(x, mu.reshape(*batch, self.n), lv.reshape(*batch, self.n))
+
+    def assign_members(self, num_particles: int, generator: torch.Generator | None = None) -> Tensor:
+        """Draws and stores a member (an elite, uniformly) per particle for TS-infinity.
+
+        Returns:
+            ``(num_particles,)`` member indices, also kept for :meth:`sample`.
+        """
+        self._check_fitted()
+        dev = generator.device if generator is not None else torch.device("cpu")
+        pick = torch.randint(len(self.elites), (int(num_particles),), generator=generator, device=dev)
+        self.particle_members = self.elites[pick.cpu()]
+        return self.particle_members
+
+    def sample(self, x: Tensor, u: Tensor, generator: torch.Generator | None = None,
+               member_idx: Tensor | None = None) -> Tensor:
+        """One draw ``(..., n)`` of the next state under the configured propagation.
+
+        - ``"ts1"``: a uniformly random elite per row, new every call.
+        - ``"tsinf"``: the member of each particle, from ``member_idx`` or else the assignments of
+          :meth:`assign_members`; particles are ``x``'s leading dim (``(P, n)`` or ``(P, ..., n)``).
+        - ``"mean"``: a draw from :meth:`predict`'s moment-matched Gaussian.
+
+        Args:
+            x: ``(..., n)`` states.
+            u: ``(..., m)`` actions.
+            generator: source of the member choice and the Gaussian noise (any device).
+            member_idx: member indices (0..E-1, elite or not) whose shape is a prefix of the batch
+                shape, e.g. ``(P,)``; given, it overrides the propagation mode's member choice.
+
+        Raises:
+            RuntimeError: for ``"tsinf"`` without ``member_idx`` or assignments matching ``x``.
+        """
+        self._check_fitted()
+        batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        gdev = generator.device if generator is not None else torch.device("cpu")
+        mode = self.config.propagation
+        if member_idx is None and mode == "tsinf":
+            pm = self.particle_members
+            if pm is None or len(batch) == 0 or pm.shape[0] != batch[0]:
+                have = None if pm is None else tuple(pm.shape)
+                raise RuntimeError(f"tsinf needs member_idx or assign_members(P) with P = x.shape[0] "
+                                   f"(assignments {have}, batch {tuple(batch)})")
+            member_idx = pm
+        if member_idx is not None:
+            mi = member_idx.reshape(*member_idx.shape, *([1] * (len(batch) - member_idx.dim())))
+            mean, var = self._predict_rows(x, u, mi.long())
+        elif mode == "ts1":
+            pick = torch.randint(len(self.elites), tuple(batch), generator=generator, device=gdev)
+            mean, var = self._predict_rows(x, u, self.elites[pick.cpu()])
+        else:
+            mean, var = self.predict(x, u)
+        eps = torch.randn(mean.shape, generator=generator, device=gdev, dtype=mean.dtype)
+        return mean + var.sqrt() * eps.to(mean.device)
+
+    # ----------------------------------------------------------------------------- persistence
+
+    def state_dict(self) -> dict[str, Any]:
+        """Config, dims, transform, network tensors (on the CPU), elites and the fitted flag."""
+        return {"config": asdict(self.config), "n": self.n, "m": self.m,
+                "transform": self.transform.state_dict(),
+                "net": {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()},
+                "elites": self.elites.clone(), "fitted": self.fitted}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restores :meth:`state_dict` onto this model's device (its config is replaced)."""
+        cfg = dict(state["config"])
+        cfg["hidden"], cfg["angle_dims"] = tuple(cfg["hidden"]), tuple(cfg["angle_dims"])
+        self.config = EnsembleConfig(**cfg)
+        self.n, self.m = int(state["n"]), int(state["m"])
+        self.transform = IOTransform.from_state_dict(state["transform"])
+        self.net = self._build()
+        self.net.load_state_dict(state["net"])
+        self.net.eval()
+        self.elites = torch.as_tensor(state["elites"]).long().cpu()
+        self.fitted = bool(state["fitted"])
+        self.particle_members = None
