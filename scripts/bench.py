@@ -16,6 +16,14 @@ Sections:
                    systems), with plots ``ilqr_vs_horizon.png`` and ``ilqr_vs_state_dim.png``.
     peers          pytorch-mppi's MPPI and mpc.pytorch's box-DDP next to ours, where installed
                    (``pip install -e .[bench]``; mpc with ``pip install --no-deps mpc``, see setup.cfg).
+    models_ensemble
+                   probabilistic ensemble (E=5, 4x200, 10,000 pendulum transitions, 50 epochs): one
+                   batched fit vs 5 sequential single-member fits (target >= 3x), predict_members
+                   throughput on (500, 20), held-out one-step RMSE / z-variance and 30-step open-loop
+                   rollout error (small config E=3, 64x64, 2,000 transitions).
+    models_gp      GP fit (N=300, D=5, E=4; target <= 2 s), one moment-matching step (<= 2 ms), a
+                   40-step moment-matched trajectory plus gradient (<= 0.2 s), and fit time vs N,
+                   exact and sparse (M=200), with the plot ``gp_fit_vs_n.png``.
 
 Thread setting: torch and BLAS run with one thread (``torch.set_num_threads(1)``,
 ``OPENBLAS_NUM_THREADS=1``) unless ``--threads`` says otherwise; every JSON records it, with the
@@ -28,6 +36,7 @@ episodes give the same return. All planning runs in float64 on the CPU.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -649,6 +658,229 @@ def bench_peers(opts: Opts) -> list[Row]:
     return _peer_pytorch_mppi(opts, sw) + _peer_mpc_pytorch(opts, sw)
 
 
+# --------------------------------------------------------------------------------------------
+# Learned models
+# --------------------------------------------------------------------------------------------
+
+
+def _pendulum_transitions(steps: int, seed: int, episode_len: int = 100) -> Any:
+    """Random torques in ``[-3, 3]`` on the swing-up's true dynamics, ``obs="angle"`` (wrapped angle).
+
+    Like ``tests/test_models_ensemble.py``'s ``_collect``: every episode starts from a uniformly
+    random state (angle in ``[-pi, pi)``, velocity in ``[-8, 8]``); all episodes step in one batch.
+    """
+    import torch
+
+    from envs.pendulum_swingup import dynamics, wrap_angle
+    from mbrl_agents.models import Transitions
+
+    g = torch.Generator().manual_seed(seed)
+    episodes = math.ceil(steps / episode_len)
+    x = torch.stack((torch.rand(episodes, generator=g, dtype=torch.float64) * 2 * math.pi - math.pi,
+                     torch.rand(episodes, generator=g, dtype=torch.float64) * 16 - 8), -1)
+    obs_l, act_l, nxt_l = [], [], []
+    for _ in range(episode_len):
+        u = (torch.rand(episodes, 1, generator=g, dtype=torch.float64) * 2 - 1) * U_MAX
+        nxt = dynamics(x, u)
+        obs_l.append(torch.stack((wrap_angle(x[:, 0]), x[:, 1]), -1))
+        act_l.append(u)
+        nxt_l.append(torch.stack((wrap_angle(nxt[:, 0]), nxt[:, 1]), -1))
+        x = nxt
+    obs, act, nxt = (torch.stack(t, 1).reshape(-1, t[0].shape[-1])[:steps] for t in (obs_l, act_l, nxt_l))
+    N = obs.shape[0]
+    return Transitions(obs, act, nxt, torch.zeros(N, dtype=torch.float64), torch.zeros(N, dtype=torch.bool))
+
+
+def bench_models_ensemble(opts: Opts) -> list[Row]:
+    """The probabilistic ensemble: batched fit and prediction, accuracy on the pendulum.
+
+    Fit: E=5 members of 4 x 200 SiLU on 10,000 pendulum transitions, 50 epochs (patience 10**6,
+    so every epoch runs), in one batched ``fit``, vs the same 5 networks (seeds 0..4) fitted one
+    after another as single-member ensembles; target speedup >= 3. Predict: member-predictions
+    per second of ``predict_members`` on a ``(500, 20)`` batch (E x 10,000 per call). Accuracy
+    (the tests' small config: E=3, 64 x 64, 2,000 transitions, 60 epochs): held-out one-step RMSE
+    over each dim's std and z-score variance (from the fit metrics), and the 30-step open-loop
+    error of the mean prediction from 50 fresh random start states under random torques, against
+    the true dynamics (angle differences wrapped): per start, the RMSE over the 30 steps; then
+    the mean over starts.
+    """
+    import torch
+
+    from envs.pendulum_swingup import dynamics, wrap_angle
+    from mbrl_agents.models import EnsembleConfig, GaussianEnsemble
+
+    rows: list[Row] = []
+    E, hidden = 5, opts.size((200, 200, 200, 200), (32, 32))
+    N, epochs = opts.size(10_000, 1_000), opts.size(50, 2)
+    data = _pendulum_transitions(N, seed=0)
+    cfg = EnsembleConfig(members=E, hidden=hidden, epochs=epochs, patience=10**6, angle_dims=(0,),
+                         device="cpu")
+    for warm in (cfg, dataclasses.replace(cfg, members=1)):  # untimed: first-call (allocator, kernel) costs
+        GaussianEnsemble(2, 1, dataclasses.replace(warm, epochs=1)).fit(data)
+    model = GaussianEnsemble(2, 1, cfg)
+    metrics, fit_s = _timed(model.fit, data)
+    seq_s = 0.0
+    for seed in range(E):
+        single = GaussianEnsemble(2, 1, dataclasses.replace(cfg, members=1, seed=seed))
+        _, t = _timed(single.fit, data)
+        seq_s += t
+    speedup = seq_s / fit_s
+    rows.append({"part": "fit", "members": E, "hidden": "x".join(map(str, hidden)), "transitions": N,
+                 "epochs": int(metrics["epochs"]), "fit_s": fit_s, "sequential_s": seq_s,
+                 "speedup": speedup, "target_speedup": 3.0, "meets_target": speedup >= 3.0})
+
+    g = torch.Generator().manual_seed(1)
+    xb = torch.stack((torch.rand(500, 20, generator=g, dtype=torch.float64) * 2 * math.pi - math.pi,
+                      torch.rand(500, 20, generator=g, dtype=torch.float64) * 16 - 8), -1)
+    ub = (torch.rand(500, 20, 1, generator=g, dtype=torch.float64) * 2 - 1) * U_MAX
+    with torch.no_grad():
+        t = _median_time(lambda: model.predict_members(xb, ub), max(opts.repeats, 3))
+    rows.append({"part": "predict_members", "members": E, "batch": "500x20", "ms_per_call": 1e3 * t,
+                 "member_predictions_per_s": E * 500 * 20 / t})
+
+    acc_cfg = EnsembleConfig(members=3, hidden=(64, 64), epochs=opts.size(60, 5), batch_size=64,
+                             patience=10, angle_dims=(0,), device="cpu")
+    n_acc = opts.size(2_000, 500)
+    acc = GaussianEnsemble(2, 1, acc_cfg)
+    m = acc.fit(_pendulum_transitions(n_acc, seed=2))
+    T, starts = 30, 50
+    g = torch.Generator().manual_seed(3)
+    x_true = torch.stack((torch.rand(starts, generator=g, dtype=torch.float64) * 2 * math.pi - math.pi,
+                          torch.rand(starts, generator=g, dtype=torch.float64) * 16 - 8), -1)
+    U = (torch.rand(T, starts, 1, generator=g, dtype=torch.float64) * 2 - 1) * U_MAX
+    x_pred = x_true.clone()
+    sq = torch.zeros(starts, 2, dtype=torch.float64)
+    with torch.no_grad():
+        for t_ in range(T):
+            x_true = dynamics(x_true, U[t_])
+            x_pred, _ = acc.predict(x_pred, U[t_])
+            d = x_pred - x_true
+            sq += torch.stack((wrap_angle(d[:, 0]), d[:, 1]), -1) ** 2
+    traj_rmse = (sq / T).sqrt().mean(0)  # mean over starts of each start's RMSE over the T steps
+    rows.append({"part": "accuracy", "config": f"small (E=3, 64x64, {n_acc} transitions, "
+                                               f"{acc_cfg.epochs} epochs)",
+                 "epochs": int(m["epochs"]),
+                 "holdout_rmse_frac_angle": m["holdout_rmse_frac_0"],
+                 "holdout_rmse_frac_velocity": m["holdout_rmse_frac_1"],
+                 "holdout_z_var_angle": m["holdout_z_var_0"], "holdout_z_var_velocity": m["holdout_z_var_1"],
+                 "rollout_steps": T, "rollout_starts": starts,
+                 "rollout_rmse_angle": float(traj_rmse[0]), "rollout_rmse_velocity": float(traj_rmse[1])})
+    return rows
+
+
+def _gp_data(N: int, D: int, E: int, seed: int) -> tuple[Tensor, Tensor]:
+    """Seeded smooth regression data: ``X ~ U[-2, 2]^D``, ``Y = 0.1 sin(X A) + noise (std 0.01)``."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    X = torch.rand(N, D, generator=g, dtype=torch.float64) * 4 - 2
+    A = torch.randn(D, E, generator=g, dtype=torch.float64) / math.sqrt(D)
+    Y = 0.1 * torch.sin(X @ A) + 0.01 * torch.randn(N, E, generator=g, dtype=torch.float64)
+    return X, Y
+
+
+def bench_models_gp(opts: Opts) -> list[Row]:
+    """The GP: fit, moment matching, a propagated trajectory with its gradient, fit time vs N.
+
+    Data: ``_gp_data`` with 5 inputs (4 "state" + 1 "action") and 4 outputs (deltas). Fit: N=300,
+    L-BFGS (default 100 iterations), target <= 2 s. One moment-matching step on ``N(mu, Sigma)``
+    (D=5), target <= 2 ms. Trajectory: 40 steps of ``x_{t+1} = x_t + delta`` with ``delta`` moment
+    matched from the joint Gaussian of ``(x, u = K x)``, fixed linear ``K (1, 4)``; the cost is the
+    sum of ``E|x_t|^2``; timed forward plus ``backward`` w.r.t. ``K``, target <= 0.2 s. Fit vs N:
+    Adam with a fixed iteration count, exact (N = 100, 300, 1000) and sparse VFE (N = 100 ...
+    3000, M = 200); plot ``gp_fit_vs_n.png``.
+    """
+    import torch
+
+    from mbrl_agents.models import GaussianProcess, GPConfig, moment_match
+
+    rows: list[Row] = []
+    D, E, n_state = 5, 4, 4
+    X, Y = _gp_data(opts.size(300, 100), D, E, seed=0)
+    gp = GaussianProcess(GPConfig(iterations=opts.size(100, 20)))
+    fit_info, fit_s = _timed(gp.fit, X, Y)
+    rows.append({"part": "fit", "N": X.shape[0], "D": D, "E": E, "optimizer": "lbfgs",
+                 "iterations": gp.config.iterations, "fit_s": fit_s, "log_ml_after": fit_info["log_ml_after"],
+                 "target_s": 2.0, "meets_target": fit_s <= 2.0})
+
+    g = torch.Generator().manual_seed(1)
+    mu = 0.5 * torch.randn(D, generator=g, dtype=torch.float64)
+    Lm = 0.1 * torch.randn(D, D, generator=g, dtype=torch.float64)
+    Sigma = Lm @ Lm.T + 1e-3 * torch.eye(D, dtype=torch.float64)
+    gp.posterior()  # cached before timing
+    with torch.no_grad():
+        mm_s = _median_time(lambda: moment_match(gp, mu, Sigma), max(opts.repeats, 5) * 4)
+    rows.append({"part": "moment_match", "N": X.shape[0], "D": D, "E": E, "ms": 1e3 * mm_s,
+                 "target_ms": 2.0, "meets_target": 1e3 * mm_s <= 2.0})
+
+    steps = 40
+    K0 = 0.1 * torch.randn(1, n_state, generator=g, dtype=torch.float64)
+    x0 = 0.5 * torch.randn(n_state, generator=g, dtype=torch.float64)
+    S0 = 1e-2 * torch.eye(n_state, dtype=torch.float64)
+
+    def trajectory() -> tuple[float, float]:
+        K = K0.clone().requires_grad_(True)
+        m, S, cost = x0, S0, torch.zeros((), dtype=torch.float64)
+        C = torch.cat((torch.eye(n_state, dtype=torch.float64), K), 0)  # (5, 4): (x, u) = C x
+        for _ in range(steps):
+            mj, Sj = C @ m, C @ S @ C.T
+            dm, dS, io = moment_match(gp, mj, Sj)
+            cxd = io[:n_state]  # Cov[x, delta]
+            m = m + dm
+            S = S + dS + cxd + cxd.T
+            cost = cost + (m @ m) + torch.diagonal(S).sum()
+        cost.backward()
+        assert K.grad is not None
+        return float(cost.detach()), float(K.grad.norm())
+
+    cost, grad_norm = trajectory()
+    traj_s = _median_time(trajectory, opts.repeats, warmup=False)
+    rows.append({"part": "trajectory_grad", "N": X.shape[0], "steps": steps, "seconds": traj_s,
+                 "cost": cost, "grad_norm": grad_norm, "target_s": 0.2, "meets_target": traj_s <= 0.2})
+
+    iters = opts.size(50, 5)
+    M = opts.size(200, 50)
+    sweeps = {"exact": opts.size([100, 300, 1000], [100, 300]),
+              "sparse": opts.size([100, 300, 1000, 3000], [100, 300, 1000])}
+    curves: dict[str, tuple[list[int], list[float]]] = {}
+    for kind, ns in sweeps.items():
+        secs = []
+        for n in ns:
+            Xn, Yn = _gp_data(n, D, E, seed=n)
+            cfg = GPConfig(optimizer="adam", iterations=iters, inducing_points=M,
+                           max_points=10**9 if kind == "exact" else 1)
+            model = GaussianProcess(cfg)
+            info, t = _timed(model.fit, Xn, Yn)
+            assert bool(info["sparse"]) == (kind == "sparse")
+            secs.append(t)
+            rows.append({"part": "fit_vs_n", "kind": kind, "N": n, "M": M if kind == "sparse" else None,
+                         "iterations": iters, "fit_s": t, "ms_per_iteration": 1e3 * t / iters})
+        curves[kind] = (ns, secs)
+    _plot_fit_vs_n(opts.out / "gp_fit_vs_n.png", curves, iters, M)
+    return rows
+
+
+def _plot_fit_vs_n(path: Path, curves: dict[str, tuple[list[int], list[float]]], iters: int, M: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for kind, (ns, secs) in curves.items():
+        ax.plot(ns, secs, "o-", label=kind if kind == "exact" else f"sparse (M={M})")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("training points N")
+    ax.set_ylabel("fit time (s)")
+    ax.set_title(f"GP fit (D=5, E=4), Adam {iters} iterations", fontsize=10)
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 SECTIONS: dict[str, Callable[[Opts], list[Row]]] = {
     "envs": bench_envs,
     "ilqr_mpc": bench_ilqr_mpc,
@@ -656,6 +888,8 @@ SECTIONS: dict[str, Callable[[Opts], list[Row]]] = {
     "cem_mpc": bench_cem_mpc,
     "ilqr_scaling": bench_ilqr_scaling,
     "peers": bench_peers,
+    "models_ensemble": bench_models_ensemble,
+    "models_gp": bench_models_gp,
 }
 
 
@@ -677,6 +911,12 @@ REPORT_FIELDS: dict[str, tuple[str, ...]] = {
     "ilqr_scaling": ("sweep", "T", "n", "m", "ms_per_iteration", "slope_ms_per_step", "exponent", "r2"),
     "peers": ("peer", "planner", "K", "lambda", "T", "median_ms", "return", "time_s", "cost",
               "time_vs_ours", "status"),
+    "models_ensemble": ("part", "config", "members", "hidden", "transitions", "epochs", "fit_s",
+                        "sequential_s", "speedup", "meets_target", "member_predictions_per_s",
+                        "holdout_rmse_frac_angle", "holdout_rmse_frac_velocity", "holdout_z_var_angle",
+                        "holdout_z_var_velocity", "rollout_rmse_angle", "rollout_rmse_velocity"),
+    "models_gp": ("part", "kind", "N", "M", "iterations", "fit_s", "ms", "seconds", "ms_per_iteration",
+                  "target_s", "target_ms", "meets_target"),
 }
 
 
@@ -714,7 +954,7 @@ def write_report(out: Path, readme: Path | None) -> str:
     body = report_markdown(out)
     (out / "README.md").write_text(
         "# bench\n\nGenerated by `python scripts/bench.py` (medians; full rows in the JSON files, "
-        "plots `ilqr_vs_horizon.png`, `ilqr_vs_state_dim.png`).\n\n" + body
+        "plots `ilqr_vs_horizon.png`, `ilqr_vs_state_dim.png`, `gp_fit_vs_n.png`).\n\n" + body
     )
     if readme is not None and readme.exists():
         try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -12,7 +13,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "bench.py"
-SECTIONS = ("envs", "ilqr_mpc", "ilqr_batch", "cem_mpc", "ilqr_scaling", "peers")
+SECTIONS = ("envs", "ilqr_mpc", "ilqr_batch", "cem_mpc", "ilqr_scaling", "peers", "models_ensemble",
+            "models_gp")
 
 
 @pytest.mark.slow
@@ -30,7 +32,7 @@ def test_bench_quick_writes_every_section(tmp_path: Path) -> None:
         assert record["machine"]["torch_threads"] == 1
         rows = record["rows"]
         assert rows and all(isinstance(row, dict) and row for row in rows), name
-    for plot in ("ilqr_vs_horizon.png", "ilqr_vs_state_dim.png"):
+    for plot in ("ilqr_vs_horizon.png", "ilqr_vs_state_dim.png", "gp_fit_vs_n.png"):
         assert (tmp_path / plot).stat().st_size > 0
 
     mpc_rows = json.loads((tmp_path / "ilqr_mpc.json").read_text())["rows"]
@@ -45,3 +47,13 @@ def test_bench_quick_writes_every_section(tmp_path: Path) -> None:
     assert any(r["sweep"] == "horizon_fit" and 0.0 <= r["r2"] <= 1.0 for r in scaling)
     for r in json.loads((tmp_path / "peers.json").read_text())["rows"]:
         assert "peer" in r and "status" in r
+
+    ens = {r["part"]: r for r in json.loads((tmp_path / "models_ensemble.json").read_text())["rows"]}
+    assert set(ens) == {"fit", "predict_members", "accuracy"}
+    assert ens["fit"]["fit_s"] > 0 and ens["fit"]["sequential_s"] > 0 and "meets_target" in ens["fit"]
+    assert ens["predict_members"]["member_predictions_per_s"] > 0
+    assert all(math.isfinite(ens["accuracy"][k]) for k in ("holdout_rmse_frac_angle", "rollout_rmse_angle"))
+    gp = json.loads((tmp_path / "models_gp.json").read_text())["rows"]
+    assert {r["part"] for r in gp} == {"fit", "moment_match", "trajectory_grad", "fit_vs_n"}
+    assert {r["kind"] for r in gp if r["part"] == "fit_vs_n"} == {"exact", "sparse"}
+    assert all(math.isfinite(r["grad_norm"]) for r in gp if r["part"] == "trajectory_grad")
