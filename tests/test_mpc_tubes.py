@@ -141,3 +141,16 @@ def test_bad_input() -> None:
     plan = cem(dynamics, _cost, _hanging(), torch.zeros(10, 1, dtype=F64), cfg)
     with pytest.raises(ValueError, match="no feedback gains"):
         TubePolicy.from_plan(plan)
+
+
+def test_tube_library_build_from_open_loop_ilqr() -> None:
+    starts = torch.tensor([[0.5, 0.0], [-0.5, 0.0], [0.2, 1.0]], dtype=F64)
+    library, plans = TubeLibrary.build(dynamics, _cost, starts, torch.zeros(20, 1, dtype=F64),
+                                       ILQRConfig(max_iterations=20, **BOX), state_diff=_diff)
+    assert library.X.shape == (3, 21, 2) and library.K.shape == (3, 20, 1, 2)
+    assert library.weights is not None and library.weights.tolist() == [1.0, 1.0]
+    assert library.u_min is not None and library.u_min.tolist() == [-3.0]
+    torch.testing.assert_close(library.X, plans.X)
+    # on its own tube points the library acts exactly as the plans do
+    for t in range(20):
+        torch.testing.assert_close(library(plans.X[:, t]), plans.U[:, t])

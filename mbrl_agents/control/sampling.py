@@ -40,8 +40,8 @@ PerDim = float | Sequence[float]
 
 
 @dataclass(frozen=True)
-class CEMConfig:
-    """Cross-entropy method (Rubinstein; as in PETS, Chua et al. 2018) with white Gaussian noise."""
+class _CrossEntropyConfig:
+    """Fields CEM and iCEM share; each config below sets its own defaults where they differ."""
 
     population: int = 500
     """Samples per iteration (``P``), >= 2."""
@@ -70,12 +70,21 @@ class CEMConfig:
     """Seed of the generator created when none is passed."""
 
     def __post_init__(self) -> None:
-        _check_common(self, "CEMConfig")
-        _check_elites(self, "CEMConfig")
+        _check_common(self, type(self).__name__)
+        _check_elites(self, type(self).__name__)
 
 
 @dataclass(frozen=True)
-class ICEMConfig:
+class CEMConfig(_CrossEntropyConfig):
+    """Cross-entropy method (Rubinstein; as in PETS, Chua et al. 2018) with white Gaussian noise.
+
+    Fields and defaults are those of the shared cross-entropy settings (population 500, 50
+    elites, 5 iterations, no kept elites, the final mean returned).
+    """
+
+
+@dataclass(frozen=True)
+class ICEMConfig(_CrossEntropyConfig):
     """Improved CEM (Pinneri et al. 2020): coloured noise, population decay, kept elites."""
 
     population: int = 300
@@ -84,37 +93,22 @@ class ICEMConfig:
     """Lowest-cost samples the distribution is refitted to, in ``[1, population]``."""
     iterations: int = 3
     """Maximum number of sample-refit iterations, >= 1."""
-    init_std: PerDim = 1.0
-    """Initial standard deviation of the sampling distribution, scalar or per action dim (> 0)."""
-    min_std: float = 1e-3
-    """Early stop (and ``converged``) once every std of a problem is below this (>= 0)."""
-    alpha: float = 0.1
-    """Momentum in ``[0, 1)``: ``mean <- alpha mean + (1 - alpha) elite_mean``, same for std."""
+    keep_elites_fraction: float = 0.3
+    """Fraction of the elites (best first) re-evaluated in the next iteration, and of the passed
+    ``elites`` in the first one, in ``[0, 1]``."""
+    return_best: bool = True
+    """Return the lowest-cost sample seen in any iteration (the paper's choice) instead of the
+    final mean."""
     beta: float = 2.0
     """Colour of the noise along time: power spectrum ``~ 1/f^beta`` (0 white, 2 red/Brownian)."""
     population_decay: float = 1.25
     """``gamma >= 1``: iteration ``i`` draws ``max(population gamma^-i, 2 num_elites)`` samples
     (at most ``population``)."""
-    keep_elites_fraction: float = 0.3
-    """Fraction of the elites (best first) re-evaluated in the next iteration, and of the passed
-    ``elites`` in the first one, in ``[0, 1]``."""
     add_mean: bool = True
     """Add the current mean as a sample in the last iteration."""
-    u_min: PerDim | None = None
-    """Lower action bound, scalar or per action dim; None for unbounded."""
-    u_max: PerDim | None = None
-    """Upper action bound, scalar or per action dim; None for unbounded."""
-    particles: int = 1
-    """Rollouts per sample (``K``, >= 1); a sample's cost is the mean over its particles."""
-    return_best: bool = True
-    """Return the lowest-cost sample seen in any iteration (the paper's choice) instead of the
-    final mean."""
-    seed: int = 0
-    """Seed of the generator created when none is passed."""
 
     def __post_init__(self) -> None:
-        _check_common(self, "ICEMConfig")
-        _check_elites(self, "ICEMConfig")
+        super().__post_init__()
         if not math.isfinite(self.beta):
             raise ValueError(f"ICEMConfig.beta must be finite, got {self.beta}")
         if not (math.isfinite(self.population_decay) and self.population_decay >= 1.0):
@@ -163,7 +157,7 @@ def _check_positive(value: PerDim, name: str) -> None:
         raise ValueError(f"{name} must be finite and > 0 (scalar or one per action dim), got {value}")
 
 
-def _check_common(cfg: CEMConfig | ICEMConfig | MPPIConfig, name: str) -> None:
+def _check_common(cfg: _CrossEntropyConfig | MPPIConfig, name: str) -> None:
     if cfg.population < 2:
         raise ValueError(f"{name}.population must be >= 2, got {cfg.population}")
     if cfg.iterations < 1:
@@ -186,7 +180,7 @@ def _check_common(cfg: CEMConfig | ICEMConfig | MPPIConfig, name: str) -> None:
             raise ValueError(f"{name}.u_min must be <= u_max, got u_min={cfg.u_min}, u_max={cfg.u_max}")
 
 
-def _check_elites(cfg: CEMConfig | ICEMConfig, name: str) -> None:
+def _check_elites(cfg: _CrossEntropyConfig, name: str) -> None:
     if not 1 <= cfg.num_elites <= cfg.population:
         raise ValueError(
             f"{name}.num_elites must be in [1, population={cfg.population}], got {cfg.num_elites}"

@@ -34,26 +34,41 @@ def euclidean_diff(x: Tensor, X: Tensor) -> Tensor:
     return x - X
 
 
-def _clip(u: Tensor, u_min: Tensor | None, u_max: Tensor | None) -> Tensor:
-    return u if u_min is None and u_max is None else torch.clamp(u, min=u_min, max=u_max)
+def _bound(b: object, m: int, like: Tensor) -> Tensor | None:
+    """An action bound (None, scalar or per dim) as an ``(m,)`` tensor like ``like``, or None."""
+    if b is None:
+        return None
+    return torch.as_tensor(b, dtype=like.dtype, device=like.device).reshape(-1).expand(m)
 
 
 @dataclass
-class TubePolicy:
-    """``u_t = clip(U_t + K_t (x - X_t))`` along one plan; past its end it keeps the last law."""
+class _Tubes:
+    """Planned states, actions and gains with the local law ``clip(U + K state_diff(x, X))``."""
 
     X: Tensor
-    """``(T+1, n)`` planned states."""
+    """``(..., T+1, n)`` planned states."""
     U: Tensor
-    """``(T, m)`` planned actions."""
+    """``(..., T, m)`` planned actions."""
     K: Tensor
-    """``(T, m, n)`` feedback gains."""
+    """``(..., T, m, n)`` feedback gains."""
     u_min: Tensor | None = None
     """``(m,)`` lower action bound, or None."""
     u_max: Tensor | None = None
     """``(m,)`` upper action bound, or None."""
     state_diff: StateDiff = euclidean_diff
     """How to subtract states (wrap angles here)."""
+
+    def _law(self, x: Tensor, X: Tensor, U: Tensor, K: Tensor) -> Tensor:
+        u = U + (K @ self.state_diff(x, X)[..., None])[..., 0]
+        if self.u_min is None and self.u_max is None:
+            return u
+        return torch.clamp(u, min=self.u_min, max=self.u_max)
+
+
+@dataclass
+class TubePolicy(_Tubes):
+    """``u_t = clip(U_t + K_t (x - X_t))`` along one plan (``X (T+1, n)``, ``U (T, m)``,
+    ``K (T, m, n)``); past its end it keeps the last law."""
 
     def __post_init__(self) -> None:
         T = self.U.shape[-2]
@@ -77,34 +92,24 @@ class TubePolicy:
     def __call__(self, x: Tensor, t: int) -> Tensor:
         """The action at step ``t`` (clamped to the last step beyond the horizon) for ``x (..., n)``."""
         t = min(max(t, 0), self.horizon - 1)
-        dx = self.state_diff(x, self.X[t])
-        return _clip(self.U[t] + (self.K[t] @ dx[..., None])[..., 0], self.u_min, self.u_max)
+        return self._law(x, self.X[t], self.U[t], self.K[t])
 
 
 @dataclass
-class TubeLibrary:
+class TubeLibrary(_Tubes):
     """Many tubes acting as one global policy: the nearest tube point decides the law.
 
-    Distance: ``|| W^(1/2) state_diff(x, X_{l,t}) ||`` over every tube ``l`` and every step
-    ``t < T`` (the last planned state has no action of its own).
+    ``X (L, T+1, n)``, ``U (L, T, m)``, ``K (L, T, m, n)`` stack ``L`` tubes. Distance:
+    ``|| W^(1/2) state_diff(x, X_{l,t}) ||`` over every tube ``l`` and every step ``t < T`` (the
+    last planned state has no action of its own).
     """
 
-    X: Tensor
-    """``(L, T+1, n)`` planned states of the tubes."""
-    U: Tensor
-    """``(L, T, m)`` planned actions."""
-    K: Tensor
-    """``(L, T, m, n)`` feedback gains."""
-    weights: Tensor
-    """``(n,)`` metric weights of the nearest-point search."""
-    u_min: Tensor | None = None
-    """``(m,)`` lower action bound, or None."""
-    u_max: Tensor | None = None
-    """``(m,)`` upper action bound, or None."""
-    state_diff: StateDiff = euclidean_diff
-    """How to subtract states (wrap angles here)."""
+    weights: Tensor | None = None
+    """``(n,)`` metric weights of the nearest-point search (None: ones)."""
 
     def __post_init__(self) -> None:
+        if self.weights is None:
+            self.weights = torch.ones(self.X.shape[-1], dtype=self.X.dtype, device=self.X.device)
         L, T = self.U.shape[0], self.U.shape[1]
         if self.X.shape[:2] != (L, T + 1) or self.K.shape[:2] != (L, T):
             shapes = f"X {tuple(self.X.shape)}, U {tuple(self.U.shape)}, K {tuple(self.K.shape)}"
@@ -143,16 +148,10 @@ class TubeLibrary:
             U0 = U0.expand(starts.shape[0], *U0.shape)
         plans = ilqr(dynamics, cost, starts, U0, config, final_cost=final_cost)
         assert plans.K is not None
-        like = plans.U
-
-        def bound(b: object) -> Tensor | None:
-            if b is None:
-                return None
-            return torch.as_tensor(b, dtype=like.dtype, device=like.device).reshape(-1).expand(like.shape[-1])
-
-        lo, hi = bound(config.u_min), bound(config.u_max)
-        w = torch.ones(starts.shape[-1], dtype=like.dtype) if weights is None else weights.to(like.dtype)
-        return cls(plans.X, plans.U, plans.K, w, lo, hi, state_diff), plans
+        m = plans.U.shape[-1]
+        library = cls(plans.X, plans.U, plans.K, _bound(config.u_min, m, plans.U),
+                      _bound(config.u_max, m, plans.U), state_diff, weights)
+        return library, plans
 
     @classmethod
     def from_mpc(
@@ -192,22 +191,16 @@ class TubeLibrary:
                 us.append(u)
                 x = dynamics(x, u)
                 xs.append(x)
-        like = starts
-        w = torch.ones(starts.shape[-1], dtype=like.dtype, device=like.device) if weights is None else weights
-
-        def bound(b: object) -> Tensor | None:
-            if b is None:
-                return None
-            return torch.as_tensor(b, dtype=like.dtype, device=like.device).reshape(-1).expand(mpc.action_dim)
-
-        return cls(torch.stack(xs, 1), torch.stack(us, 1), torch.stack(ks, 1), w.to(like.dtype),
-                   bound(mpc.u_min), bound(mpc.u_max), mpc.state_diff)
+        m = mpc.action_dim
+        return cls(torch.stack(xs, 1), torch.stack(us, 1), torch.stack(ks, 1), _bound(mpc.u_min, m, starts),
+                   _bound(mpc.u_max, m, starts), mpc.state_diff, weights)
 
     def nearest(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Indices ``(tube (...), step (...))`` of the nearest tube point to each ``x (..., n)``."""
         pts = self.X[:, :-1, :]  # (L, T, n)
         d = self.state_diff(x[..., None, None, :], pts)  # (..., L, T, n)
-        dist = (d * d * self.weights).sum(-1).flatten(-2)  # (..., L*T)
+        assert self.weights is not None
+        dist = (d * d * self.weights.to(d)).sum(-1).flatten(-2)  # (..., L*T)
         idx = torch.argmin(dist, dim=-1)
         T = pts.shape[1]
         return idx // T, idx % T
@@ -215,5 +208,4 @@ class TubeLibrary:
     def __call__(self, x: Tensor) -> Tensor:
         """The library's action ``(..., m)`` for states ``x (..., n)``."""
         tube, t = self.nearest(x)
-        dx = self.state_diff(x, self.X[tube, t])
-        return _clip(self.U[tube, t] + (self.K[tube, t] @ dx[..., None])[..., 0], self.u_min, self.u_max)
+        return self._law(x, self.X[tube, t], self.U[tube, t], self.K[tube, t])
