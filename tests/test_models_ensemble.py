@@ -78,6 +78,20 @@ def test_one_step_accuracy_on_the_pendulum(fitted: tuple[GaussianEnsemble, dict[
     assert bool((rmse / delta_std < 0.02).all()), rmse / delta_std
 
 
+def test_calibration_on_the_noise_free_pendulum(fitted: tuple[GaussianEnsemble, dict[str, float]]) -> None:
+    # deterministic data: without the held-out variance recalibration the z-score variance is
+    # ~0.04 (the variance heads stay far wider than the residuals); with it, fresh data lands near 1
+    model, _ = fitted
+    fresh = _collect(500, seed=12)
+    mean, var = model.predict(fresh.obs, fresh.act)
+    z_var = (model.transform.delta(mean, fresh.next_obs) / var.sqrt()).var(0)
+    assert bool(((z_var > 0.5) & (z_var < 2.0)).all()), z_var
+    raw = GaussianEnsemble(2, 1, dataclasses.replace(SMALL, recalibrate=False))
+    raw.load_state_dict({**model.state_dict(), "var_scale": torch.ones(2)})
+    mean, var = raw.predict(fresh.obs, fresh.act)
+    assert bool(((raw.transform.delta(mean, fresh.next_obs) / var.sqrt()).var(0) < 0.5).all())
+
+
 def test_calibration_under_process_noise(data: Transitions) -> None:
     # the pendulum is deterministic: add Gaussian noise (5 % of each delta's std) to x' so that the
     # aleatoric variance has a true value; z-scores of held-out x' should then have variance ~ 1
@@ -111,7 +125,7 @@ def test_members_are_one_batched_op(tiny: GaussianEnsemble) -> None:
         mu, lv = h[:, :2], h[:, 2:]
         hi, lo = net.max_logvar[e, 0], net.min_logvar[e, 0]
         lv = lo + F.softplus(hi - F.softplus(hi - lv) - lo)
-        m_e, v_e = t.next_state(x, mu.double(), lv.exp().double())
+        m_e, v_e = t.next_state(x, mu.double(), lv.exp().double() * tiny.var_scale)  # + recalibration
         torch.testing.assert_close(means[e], m_e, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(vars_[e], v_e, rtol=1e-5, atol=1e-12)
     mean, epi, alea = tiny.predict_decomposed(x, u)

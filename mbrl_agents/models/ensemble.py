@@ -62,6 +62,8 @@ class EnsembleConfig:
     """Each member trains on its own bootstrap resample; else all on the data, shuffled per member."""
     num_elites: int | None = None
     """Members with the lowest held-out MSE used by predict/sample; None for all E."""
+    recalibrate: bool = True
+    """After training, scale the aleatoric variance per dim so held-out z-scores have variance 1."""
     propagation: Propagation = "ts1"
     """:meth:`GaussianEnsemble.sample`: ``"ts1"`` (random elite per row and call), ``"tsinf"``
     (member fixed per particle) or ``"mean"`` (the moment-matched Gaussian over elites)."""
@@ -161,6 +163,8 @@ class GaussianEnsemble:
         self.net = self._build()
         self.elites = torch.arange(config.members)
         self.fitted = False
+        #: ``(n,)`` post-hoc scale of the aleatoric variance, fitted on the held-out data (1: none)
+        self.var_scale = torch.ones(state_dim, dtype=torch.float64)
         self.particle_members: Tensor | None = None
 
     def _build(self) -> _EnsembleMLP:
@@ -268,7 +272,29 @@ class GaussianEnsemble:
         n_el = c.num_elites or E
         self.elites = torch.argsort(best_mse.cpu())[:n_el].sort().values
         self.fitted = True
+        if c.recalibrate:
+            self._recalibrate(held)
         return self._metrics(held, Zh, Yh, d64, train_loss, epochs_run, len(train))
+
+    @torch.no_grad()
+    def _recalibrate(self, held: Transitions) -> None:
+        """Scales the aleatoric variance per dim so that held-out z-scores have variance 1.
+
+        The NLL-trained variance heads shrink slowly towards residuals far below the data's
+        spread (on a deterministic simulator they stay ~20x too wide); one scalar per output dim,
+        found by bisection on ``mean(err^2 / (epistemic + c aleatoric)) = 1``, corrects that.
+        """
+        self.var_scale = torch.ones(self.n, dtype=torch.float64)
+        mean, epi, alea = self.predict_decomposed(held.obs, held.act)
+        err2 = self.transform.delta(mean, held.next_obs).pow(2).double()
+        epi, alea = epi.double(), alea.double().clamp_min(1e-30)
+        lo = torch.full((self.n,), -30.0, dtype=torch.float64)
+        hi = torch.full((self.n,), 30.0, dtype=torch.float64)
+        for _ in range(60):  # log c by bisection: z^2 decreases in c
+            mid = 0.5 * (lo + hi)
+            z2 = (err2 / (epi + torch.exp(mid) * alea)).mean(0)
+            lo, hi = torch.where(z2 > 1, mid, lo), torch.where(z2 > 1, hi, mid)
+        self.var_scale = torch.exp(0.5 * (lo + hi))
 
     @torch.no_grad()
     def _holdout_mse(self, Zh: Tensor, Yh: Tensor) -> Tensor:
@@ -314,7 +340,7 @@ class GaussianEnsemble:
     def _to_state(self, x: Tensor, mu: Tensor, logvar: Tensor) -> tuple[Tensor, Tensor]:
         """Normalised-target moments (any device, float32) to next-state mean and variance in x's dtype."""
         mu = mu.to(x.device, x.dtype)
-        var = torch.exp(logvar).to(x.device, x.dtype)
+        var = torch.exp(logvar).to(x.device, x.dtype) * self.var_scale.to(x.device, x.dtype)
         return self.transform.next_state(x, mu, var)
 
     def predict_members(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
@@ -435,7 +461,7 @@ class GaussianEnsemble:
         return {"config": asdict(self.config), "n": self.n, "m": self.m,
                 "transform": self.transform.state_dict(),
                 "net": {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()},
-                "elites": self.elites.clone(), "fitted": self.fitted}
+                "elites": self.elites.clone(), "fitted": self.fitted, "var_scale": self.var_scale.clone()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restores :meth:`state_dict` onto this model's device (its config is replaced)."""
@@ -449,4 +475,5 @@ class GaussianEnsemble:
         self.net.eval()
         self.elites = torch.as_tensor(state["elites"]).long().cpu()
         self.fitted = bool(state["fitted"])
+        self.var_scale = torch.as_tensor(state.get("var_scale", torch.ones(self.n)), dtype=torch.float64)
         self.particle_members = None
