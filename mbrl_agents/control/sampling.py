@@ -40,7 +40,21 @@ PerDim = float | Sequence[float]
 
 
 @dataclass(frozen=True)
-class _CrossEntropyConfig:
+class _SamplerConfig:
+    """Fields every sampling planner shares (they come first in each config's field order)."""
+
+    u_min: PerDim | None = None
+    """Lower action bound, scalar or per action dim; None for unbounded."""
+    u_max: PerDim | None = None
+    """Upper action bound, scalar or per action dim; None for unbounded."""
+    particles: int = 1
+    """Rollouts per sample (``K``, >= 1); a sample's cost is the mean over its particles."""
+    seed: int = 0
+    """Seed of the generator created when none is passed."""
+
+
+@dataclass(frozen=True)
+class _CrossEntropyConfig(_SamplerConfig):
     """Fields CEM and iCEM share; each config below sets its own defaults where they differ."""
 
     population: int = 500
@@ -58,16 +72,8 @@ class _CrossEntropyConfig:
     keep_elites_fraction: float = 0.0
     """Fraction of the elites re-evaluated in the next iteration (in ``[0, 1]``); with any kept,
     the best cost per iteration never increases for deterministic dynamics."""
-    u_min: PerDim | None = None
-    """Lower action bound, scalar or per action dim; None for unbounded."""
-    u_max: PerDim | None = None
-    """Upper action bound, scalar or per action dim; None for unbounded."""
-    particles: int = 1
-    """Rollouts per sample (``K``, >= 1); a sample's cost is the mean over its particles."""
     return_best: bool = False
     """Return the lowest-cost sample seen in any iteration instead of the final mean."""
-    seed: int = 0
-    """Seed of the generator created when none is passed."""
 
     def __post_init__(self) -> None:
         _check_common(self, type(self).__name__)
@@ -116,7 +122,7 @@ class ICEMConfig(_CrossEntropyConfig):
 
 
 @dataclass(frozen=True)
-class MPPIConfig:
+class MPPIConfig(_SamplerConfig):
     """Model predictive path integral control (Williams et al. 2017), without the control-cost term."""
 
     population: int = 1000
@@ -129,14 +135,6 @@ class MPPIConfig:
     """Temperature (> 0): weights are ``softmax(-(cost - min cost) / lambda_)``."""
     tol: float = 1e-4
     """``converged`` (and early stop) once an update moves no action by more than this (>= 0)."""
-    u_min: PerDim | None = None
-    """Lower action bound, scalar or per action dim; None for unbounded."""
-    u_max: PerDim | None = None
-    """Upper action bound, scalar or per action dim; None for unbounded."""
-    particles: int = 1
-    """Rollouts per sample (``K``, >= 1); a sample's cost is the mean over its particles."""
-    seed: int = 0
-    """Seed of the generator created when none is passed."""
 
     def __post_init__(self) -> None:
         _check_common(self, "MPPIConfig")
