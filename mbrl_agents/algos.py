@@ -23,7 +23,7 @@ from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 from torch import nn
 
-from mbrl_agents.agents import CEMOracle, ILQROracle, RandomAgent
+from mbrl_agents.agents import ILQR, LQR, PETS, CEMOracle, ILQROracle, RandomAgent
 
 #: Hyper-parameter keys that are not constructor arguments but are understood by the trainer.
 SPECIAL_KEYS: frozenset[str] = frozenset({"n_timesteps", "n_envs", "noise_type", "noise_std"})
@@ -61,7 +61,8 @@ class AlgoSpec:
     @property
     def takes_policy(self) -> bool:
         """Whether the constructor's first argument is SB3's ``policy`` (model-free agents)."""
-        return "policy" in inspect.signature(self.cls.__init__).parameters
+        params = [p for p in inspect.signature(self.cls.__init__).parameters if p != "self"]
+        return bool(params) and params[0] == "policy"
 
     def constructor_keys(self) -> frozenset[str]:
         """Keyword arguments the constructor accepts (those a hyper-parameter may set)."""
@@ -228,3 +229,6 @@ register_algo("ppo", PPO, "ppo.yml")
 register_algo("ilqr-oracle", ILQROracle, "ilqr-oracle.yml")
 register_algo("cem-oracle", CEMOracle, "cem-oracle.yml")
 register_algo("random", RandomAgent)
+register_algo("lqr", LQR, "lqr.yml")
+register_algo("ilqr", ILQR, "ilqr.yml")
+register_algo("pets", PETS, "pets.yml")

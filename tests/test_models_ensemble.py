@@ -241,3 +241,21 @@ def test_bad_input(data: Transitions) -> None:
         EnsembleConfig(propagation="ts2")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="num_elites"):
         EnsembleConfig(members=3, num_elites=4)
+
+
+def test_sample_particles_is_tsinf_by_reshape(tiny: GaussianEnsemble) -> None:
+    """Particle j follows member j mod E: equal to the general path with those member indices."""
+    E = tiny.members
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(4, 3, 2 * E, 2, generator=g, dtype=torch.float64)
+    u = torch.randn(4, 3, 2 * E, 1, generator=g, dtype=torch.float64)
+    fast = tiny.sample_particles(x, u, noise=False)
+    members = torch.arange(2 * E) % E
+    mean, _ = tiny._predict_rows(x, u, members.expand(4, 3, 2 * E))
+    torch.testing.assert_close(fast, mean)
+    assert fast.dtype == torch.float64 and fast.shape == x.shape
+    noisy = tiny.sample_particles(x, u, torch.Generator().manual_seed(1))
+    assert not torch.equal(noisy, fast) and torch.isfinite(noisy).all()
+    assert E > 1
+    with pytest.raises(ValueError, match="multiple"):
+        tiny.sample_particles(x[..., :1, :], u[..., :1, :])

@@ -11,6 +11,7 @@ from envs.pendulum_swingup import dynamics, reward, wrap_angle
 from mbrl_agents.control import CEMConfig, ICEMConfig, ILQRConfig, MPPIConfig, cem, icem, ilqr, mppi
 from mbrl_agents.control.mpc import MPC, MPCConfig, shift
 from mbrl_agents.control.tubes import TubeLibrary, TubePolicy
+from mbrl_agents.types import PlanResult
 
 F64 = torch.float64
 
@@ -154,3 +155,25 @@ def test_tube_library_build_from_open_loop_ilqr() -> None:
     # on its own tube points the library acts exactly as the plans do
     for t in range(20):
         torch.testing.assert_close(library(plans.X[:, t]), plans.U[:, t])
+
+
+def test_reset_with_a_mask_forgets_only_those_plans() -> None:
+    calls: list[torch.Tensor] = []
+
+    def planner(x0: torch.Tensor, U0: torch.Tensor) -> PlanResult:
+        calls.append(U0.clone())
+        U = U0 + 1.0
+        X = x0[..., None, :].expand(*x0.shape[:-1], U.shape[-2] + 1, x0.shape[-1])
+        return PlanResult(X, U, None, None, torch.zeros(x0.shape[:-1]), 1,
+                          torch.ones(x0.shape[:-1], dtype=torch.bool), {})
+
+    mpc = MPC(planner, 1, MPCConfig(horizon=3, replan_every=2))
+    x = torch.zeros(2, 2)
+    mpc.act(x)
+    mpc.reset(torch.tensor([True, False]))
+    mpc.act(x)  # forced re-plan although replan_every=2
+    assert len(calls) == 2
+    torch.testing.assert_close(calls[1][0], torch.zeros(3, 1))  # forgotten: the initial action
+    torch.testing.assert_close(calls[1][1], torch.ones(3, 1))   # kept: the shifted plan
+    mpc.reset()
+    assert mpc.plan is None

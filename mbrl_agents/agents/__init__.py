@@ -1,11 +1,22 @@
 """Agents with Stable-Baselines3's interface.
 
-So far: planners on an env's exact model (the oracles that define the normalised score) and the
-uniform-random policy (its zero point). The model-learning agents come next.
+| agent | ``--algo`` | model | planner |
+|---|---|---|---|
+| :class:`LQR` | ``lqr`` | least-squares linear | affine LQR (finite or infinite horizon) |
+| :class:`ILQR` | ``ilqr`` | probabilistic ensemble (mean) | iLQR-MPC with tube feedback |
+| :class:`PETS` | ``pets`` | probabilistic ensemble (TS-infinity) | iCEM / CEM / MPPI MPC |
+
+Plus the planners on an env's exact model (the oracles that define the normalised score) and
+the uniform-random policy (its zero point).
 """
 
 from __future__ import annotations
 
+from mbrl_agents.agents.base import ModelBasedAlgorithm, PlannerPolicy, PlanningError
+from mbrl_agents.agents.ilqr_mpc import ILQR
+from mbrl_agents.agents.lqr import LQR
 from mbrl_agents.agents.oracle import CEMOracle, ILQROracle, RandomAgent
+from mbrl_agents.agents.pets import PETS
 
-__all__ = ["CEMOracle", "ILQROracle", "RandomAgent"]
+__all__ = ["ILQR", "LQR", "PETS", "CEMOracle", "ILQROracle", "ModelBasedAlgorithm", "PlannerPolicy",
+           "PlanningError", "RandomAgent"]

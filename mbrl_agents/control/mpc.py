@@ -92,10 +92,29 @@ class MPC:
         """Actions taken from the current plan (1 right after a re-plan and its first action)."""
         return self._since
 
-    def reset(self) -> None:
-        """Forgets the warm start (call at the start of every episode)."""
-        self.plan = None
-        self._since = 0
+    def reset(self, mask: Tensor | None = None) -> None:
+        """Forgets the warm start (call at the start of every episode).
+
+        Args:
+            mask: bool ``(...)`` over the batch of systems: forget only the plans of these (their
+                warm start becomes the initial action, and every system re-plans at the next
+                step); None forgets all.
+        """
+        if mask is None or self.plan is None or bool(mask.all()) or mask.shape != self.plan.U.shape[:-2]:
+            self.plan = None
+            self._since = 0
+            return
+        if not bool(mask.any()):
+            return
+        U = self.plan.U.clone()
+        # a constant initial action is unchanged by the shift at the next (forced) re-plan
+        U[mask.to(U.device)] = torch.as_tensor(self.initial_action, dtype=U.dtype, device=U.device)
+        self.plan = self.plan._replace(U=U)
+        self._since = max(self._since, self.config.replan_every)
+
+    def restore(self, plan: PlanResult | None, steps_since_plan: int) -> None:
+        """Sets the warm start and its age (e.g. from a saved agent)."""
+        self.plan, self._since = plan, int(steps_since_plan)
 
     def _initial(self, x: Tensor) -> Tensor:
         u = torch.as_tensor(self.initial_action, dtype=x.dtype, device=x.device)

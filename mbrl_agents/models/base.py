@@ -86,6 +86,8 @@ class IOTransform:
         if self.angle_dims:
             a = x[..., list(self.angle_dims)]
             parts += [torch.sin(a), torch.cos(a)]
+        if x.shape[:-1] == u.shape[:-1]:  # the planners' case: skip the (slow) shape broadcasting
+            return torch.cat([*parts, u], dim=-1)
         batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
         parts = [p.expand(*batch, p.shape[-1]) for p in parts] + [u.expand(*batch, u.shape[-1])]
         return torch.cat(parts, dim=-1)

@@ -454,6 +454,69 @@ class GaussianEnsemble:
         eps = torch.randn(mean.shape, generator=generator, device=gdev, dtype=mean.dtype)
         return mean + var.sqrt() * eps.to(mean.device)
 
+    def sample_particles(self, x: Tensor, u: Tensor, generator: torch.Generator | None = None,
+                         noise: bool = True) -> Tensor:
+        """TS-infinity for a particle axis: particle ``j`` always follows elite ``j mod E_el``.
+
+        The same propagation as :meth:`sample` with ``member_idx = elites[arange(K) % E_el]``, but
+        the particles are regrouped by a reshape (no sort or scatter), so each elite's network
+        sees only its own ``R / E_el`` rows: this is the planners' hot path.
+
+        Args:
+            x: ``(..., K, n)`` states, ``K`` particles last before the state dim, a multiple of
+                the number of elites.
+            u: ``(..., K, m)`` actions (broadcast against ``x``).
+            generator: source of the Gaussian noise (any device).
+            noise: add the aleatoric noise (else each particle follows its member's mean).
+
+        Returns:
+            ``(..., K, n)`` next states in ``x``'s dtype and device.
+
+        Raises:
+            ValueError: if ``K`` is not a multiple of the number of elites.
+        """
+        self._check_fitted()
+        if x.shape[:-1] == u.shape[:-1]:
+            batch = x.shape[:-1]
+        else:
+            batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        K, Ee = batch[-1], len(self.elites)
+        if K % Ee:
+            raise ValueError(f"sample_particles needs a particle count that is a multiple of the "
+                             f"{Ee} elites, got {K}")
+        z = self.transform.inputs(x, u).to(self.device, torch.float32)  # (..., K, d)
+        d, lead = z.shape[-1], batch[:-1]
+        z = z.reshape(-1, K // Ee, Ee, d).permute(2, 0, 1, 3).reshape(Ee, -1, d)
+        if Ee == self.members:
+            mu, logvar = self.net(z)
+        else:
+            mu, logvar = self._forward_subset(z, self.elites.to(self.device))
+        n = self.n
+
+        def back(t: Tensor) -> Tensor:
+            return t.reshape(Ee, -1, K // Ee, n).permute(1, 2, 0, 3).reshape(*lead, K, n)
+
+        x = x if x.shape[:-1] == batch else x.expand(*batch, n)
+        mean, var = self._to_state(x, back(mu), back(logvar))
+        if not noise:
+            return mean
+        gdev = generator.device if generator is not None else torch.device("cpu")
+        eps = torch.randn(mean.shape, generator=generator, device=gdev, dtype=mean.dtype)
+        return mean + var.sqrt() * eps.to(mean.device)
+
+    def _forward_subset(self, z: Tensor, members: Tensor) -> tuple[Tensor, Tensor]:
+        """The network of ``members (E',)`` only, on ``z (E', B, d)``."""
+        net, h = self.net, z
+        last = len(net.weights) - 1
+        for i, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
+            h = torch.baddbmm(b[members], h, w[members])
+            if i < last:
+                h = net.act(h)
+        mu, logvar = h.chunk(2, dim=-1)
+        hi, lo = net.max_logvar[members], net.min_logvar[members]
+        logvar = hi - F.softplus(hi - logvar)
+        return mu, lo + F.softplus(logvar - lo)
+
     # ----------------------------------------------------------------------------- persistence
 
     def state_dict(self) -> dict[str, Any]:

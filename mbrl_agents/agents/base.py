@@ -1,0 +1,552 @@
+"""Model-based agents on Stable-Baselines3's own machinery: collect -> fit a model -> plan -> act.
+
+:class:`ModelBasedAlgorithm` subclasses SB3's ``OffPolicyAlgorithm``, so ``learn`` (callbacks,
+progress bar, TensorBoard logger, ``reset_num_timesteps``), ``predict``, the replay buffer and its
+``save_replay_buffer``, VecEnvs and the zip format are SB3's. What differs is the policy and
+``train``:
+
+- the policy (:class:`PlannerPolicy`) owns a forward model, the reward (the env's exact torch
+  reward where it exports one, else a learned one) and a planner; its action is a plan;
+- ``train`` refits the model on everything in the replay buffer (every ``refit_every`` env
+  steps, after ``learning_starts`` uniform-random steps) and logs ``model/...``;
+- every planned action logs ``plan/decision_ms``, ``plan/iterations``, ``plan/predicted_return``.
+
+Reward becomes cost in exactly one place, :meth:`PlannerPolicy.cost`. Terminations, where the
+env has them (a known function or a learned classifier), enter the plan through an "alive" flag
+appended to the state: after a predicted termination a rollout earns nothing.
+
+Loading never unpickles: every item of the zip that SB3 would ``cloudpickle.loads`` (spaces,
+schedules, buffers of the last observation ...) is rebuilt from plain data or dropped, and the
+weights are read with ``torch.load(weights_only=True)``.
+
+Notation: ``B`` parallel envs (observations ``(B, d)``), ``m`` action dims, ``H`` horizon.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import pathlib
+import time
+import warnings
+import zipfile
+from collections.abc import Callable
+from typing import Any, ClassVar, TypeVar
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv
+from torch import Tensor, nn
+
+from mbrl_agents.models.data import DataError, Transitions
+from mbrl_agents.models.reward import LearnedReward, RewardConfig, RewardFn, known_reward
+from mbrl_agents.models.termination import LearnedTermination, TerminationFn, known_termination
+
+SelfMB = TypeVar("SelfMB", bound="ModelBasedAlgorithm")
+
+
+#: ``step(x (..., d), u (..., m)) -> x' (..., d)``: one model step of a plan's rollout.
+Step = Callable[[Tensor, Tensor], Tensor]
+
+
+class PlanningError(RuntimeError):
+    """The planner or the model produced something unusable (NaN actions, a diverged model)."""
+
+
+# --------------------------------------------------------------------------------------------
+# the env's functions and the data
+# --------------------------------------------------------------------------------------------
+
+
+def env_functions(env_id: str | None) -> tuple[RewardFn | None, TerminationFn | None]:
+    """The exact torch reward and termination of a registered env (None where it has none)."""
+    if env_id is None:
+        return None, None
+    try:
+        env = gym.make(env_id)
+    except Exception:  # an id we cannot make here: learn both
+        return None, None
+    try:
+        return known_reward(env), known_termination(env)
+    finally:
+        env.close()
+
+
+def buffer_transitions(buffer: ReplayBuffer, action_space: spaces.Box,
+                       dtype: torch.dtype = torch.float64) -> Transitions:
+    """The replay buffer's transitions with actions in the env's units (SB3 stores them in [-1, 1])."""
+    data = Transitions.from_replay_buffer(buffer, dtype)
+    low = torch.as_tensor(action_space.low, dtype=dtype)
+    high = torch.as_tensor(action_space.high, dtype=dtype)
+    act = low + 0.5 * (data.act + 1.0) * (high - low)
+    return Transitions(data.obs, act, data.next_obs, data.reward, data.terminated)
+
+
+def _jsonable(value: Any) -> Any:
+    """Tuples to lists, recursively (what JSON makes of them anyway)."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def _box_spec(space: spaces.Space[Any]) -> dict[str, Any]:
+    if not isinstance(space, spaces.Box):
+        raise ValueError(f"model-based agents need Box spaces, got {type(space).__name__}")
+    return {"low": space.low.tolist(), "high": space.high.tolist(), "shape": list(space.shape),
+            "dtype": str(space.dtype)}
+
+
+def _box(spec: dict[str, Any]) -> spaces.Box:
+    dtype = np.dtype(spec["dtype"])
+    shape = tuple(spec["shape"])
+    low = np.asarray(spec["low"], dtype=dtype).reshape(shape)
+    high = np.asarray(spec["high"], dtype=dtype).reshape(shape)
+    return spaces.Box(low=low, high=high, shape=shape, dtype=dtype)  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------------------------
+# the policy
+# --------------------------------------------------------------------------------------------
+
+
+class PlannerPolicy(BasePolicy):
+    """An SB3 policy whose actions are plans on a learned model (subclasses choose both).
+
+    Subclasses implement :meth:`_build_model`, :meth:`_fit_model` and :meth:`_plan`, and may add
+    to :meth:`_planner_state` / :meth:`_load_planner_state`.
+
+    Args:
+        observation_space: a flat Box.
+        action_space: a Box.
+        lr_schedule: unused (SB3's signature).
+        env_id: the Gymnasium id, for the env's exact reward and termination (None: learn them).
+        seed: seeds the model fits and the planner's generator.
+        device: torch device of models and planning.
+        reward: settings of the learned reward (used only when the env exports none).
+        horizon: planning horizon H.
+    """
+
+    def __init__(self, observation_space: spaces.Space[Any], action_space: spaces.Space[Any],
+                 lr_schedule: Any = None, *, env_id: str | None = None, seed: int | None = 0,
+                 device: str | torch.device = "cpu", reward: dict[str, Any] | None = None,
+                 horizon: int = 30, **_: Any) -> None:
+        super().__init__(observation_space, action_space, squash_output=False)
+        if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
+            raise ValueError(f"model-based agents need a flat Box observation space, got {observation_space}")
+        if not isinstance(action_space, spaces.Box):
+            raise ValueError(f"model-based agents need a Box action space, got {action_space}")
+        self.obs_dim = int(observation_space.shape[0])
+        self.act_dim = int(np.prod(action_space.shape))
+        self.env_id = env_id
+        self.seed_value = int(seed or 0)
+        self.horizon = int(horizon)
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        # a parameter-less anchor, so that SB3's ``policy.device`` follows ``.to(device)``
+        self._anchor = nn.Parameter(torch.empty(0, device=torch.device(device)), requires_grad=False)
+        self.known_reward, self.known_termination = env_functions(env_id)
+        self.learned_reward: LearnedReward | None = None
+        if self.known_reward is None:
+            self.learned_reward = LearnedReward(self.obs_dim, self.act_dim,
+                                                RewardConfig(**{"seed": self.seed_value, **(reward or {})}))
+        self.learned_termination: LearnedTermination | None = None
+        self.generator = torch.Generator(device=self.device).manual_seed(self.seed_value)
+        self.u_low = torch.as_tensor(action_space.low.reshape(-1), dtype=torch.float64)
+        self.u_high = torch.as_tensor(action_space.high.reshape(-1), dtype=torch.float64)
+        self.model: Any = self._build_model()
+        self.fitted = False
+        self.last_plan: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ subclass hooks
+
+    def _build_model(self) -> Any:
+        raise NotImplementedError
+
+    def _fit_model(self, data: Transitions) -> dict[str, float]:
+        """Fits ``self.model``; returns metrics."""
+        raise NotImplementedError
+
+    def _plan(self, obs: Tensor, starts: Tensor) -> tuple[Tensor, dict[str, float]]:
+        """Actions ``(B, m)`` for observations ``(B, d)`` (float64) and episode starts ``(B,)``."""
+        raise NotImplementedError
+
+    def _planner_state(self) -> dict[str, Any]:
+        return {}
+
+    def _load_planner_state(self, state: dict[str, Any]) -> None:
+        pass
+
+    def reset_planner(self) -> None:
+        """Forgets every warm start (a new model makes old plans stale)."""
+
+    # ------------------------------------------------------------------ model, reward, cost
+
+    @property
+    def ready(self) -> bool:
+        """Whether the model has been fitted (before that, the agent acts uniformly at random)."""
+        return self.fitted
+
+    def fit(self, data: Transitions) -> dict[str, float]:
+        """Fits the dynamics model (and the learned reward / termination where needed).
+
+        Returns:
+            Metrics keyed for the ``model/`` TensorBoard section.
+        """
+        metrics = {k: float(v) for k, v in self._fit_model(data).items()}
+        if self.learned_reward is not None:
+            metrics.update(self.learned_reward.fit(data))
+        if self.known_termination is None and bool(data.terminated.any()):
+            if self.learned_termination is None:
+                self.learned_termination = LearnedTermination(self.obs_dim, seed=self.seed_value)
+            metrics.update(self.learned_termination.fit(data))
+        self.fitted = True
+        self.reset_planner()
+        return metrics
+
+    def reward(self, obs: Tensor, act: Tensor) -> Tensor:
+        """Reward ``(...)`` of ``obs (..., d)``, ``act (..., m)``: the env's, or the learned one."""
+        if self.known_reward is not None:
+            return self.known_reward(obs, act)
+        assert self.learned_reward is not None
+        return self.learned_reward(obs, act)
+
+    def terminated(self, obs: Tensor) -> Tensor | None:
+        """Bool ``(...)``: ``obs (..., d)`` is terminal; None if the env is not known to terminate."""
+        if self.known_termination is not None:
+            return self.known_termination(obs)
+        if self.learned_termination is not None and self.learned_termination.fitted:
+            return self.learned_termination(obs)
+        return None
+
+    @property
+    def has_termination(self) -> bool:
+        """Whether plans carry an alive flag (the env can terminate)."""
+        return self.known_termination is not None or (
+            self.learned_termination is not None and self.learned_termination.fitted)
+
+    def cost(self, x: Tensor, u: Tensor) -> Tensor:
+        """The planning cost of a step: minus the reward, zero after a (predicted) termination.
+
+        Args:
+            x: ``(..., d)`` observations, or ``(..., d + 1)`` with the alive flag last when
+                :attr:`has_termination`.
+            u: ``(..., m)`` actions.
+        """
+        if self.has_termination:
+            return -self.reward(x[..., :-1], u) * x[..., -1]
+        return -self.reward(x, u)
+
+    def with_termination(self, step: Step) -> Step:
+        """``step`` on observations, extended by the alive flag when the env can terminate."""
+        if not self.has_termination:
+            return step
+
+        def augmented(x: Tensor, u: Tensor) -> Tensor:
+            nxt = step(x[..., :-1], u)
+            done = self.terminated(nxt)
+            assert done is not None
+            alive = x[..., -1:] * (~done).to(x.dtype)[..., None]
+            return torch.cat((nxt, alive), dim=-1)
+
+        return augmented
+
+    def planning_state(self, obs: Tensor) -> Tensor:
+        """``obs (B, d)`` with the alive flag (1) appended when the env can terminate."""
+        if self.has_termination:
+            return torch.cat((obs, torch.ones_like(obs[..., :1])), dim=-1)
+        return obs
+
+    # ------------------------------------------------------------------ acting
+
+    def _predict(self, observation: Any, deterministic: bool = False) -> Tensor:
+        obs = torch.as_tensor(observation, dtype=torch.float64, device=self.device)
+        starts = torch.zeros(obs.shape[0], dtype=torch.bool)
+        return self._act(obs, starts)
+
+    def _act(self, obs: Tensor, starts: Tensor) -> Tensor:
+        if not bool(torch.isfinite(obs).all()):
+            raise ValueError("predict got a non-finite observation")
+        if not self.fitted:  # nothing to plan with yet: act as during the random warm-up
+            low, high = self.u_low.to(obs), self.u_high.to(obs)
+            draw = torch.rand(obs.shape[0], self.act_dim, generator=self.generator, device=self.device)
+            self.last_plan = {}
+            return low + draw.to(obs) * (high - low)
+        t0 = time.perf_counter()
+        u, info = self._plan(obs, starts)
+        info["decision_ms"] = 1e3 * (time.perf_counter() - t0)
+        if not bool(torch.isfinite(u).all()):
+            raise PlanningError(
+                f"{type(self).__name__}: the planner returned non-finite actions; the model predicts "
+                f"non-finite states (has it diverged? check model/holdout_nll in TensorBoard)")
+        self.last_plan = info
+        return u
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = False) -> tuple[np.ndarray, Any]:
+        """SB3's ``predict``, for one observation ``(d,)`` or a batch ``(B, d)``.
+
+        ``episode_start (B,)`` (as ``evaluate_policy`` passes it) resets the warm starts of the
+        envs whose episode begins. Planners are deterministic given their seeded generator, so
+        ``deterministic`` changes nothing.
+
+        Before the model's first fit the actions are uniformly random (seeded), as in the warm-up.
+
+        Raises:
+            ValueError: for an observation of the wrong shape or with NaN/inf entries.
+            PlanningError: when the plan is not finite.
+        """
+        self.set_training_mode(False)
+        obs = np.asarray(observation, dtype=np.float64)
+        single = obs.shape == (self.obs_dim,)
+        if not single and (obs.ndim != 2 or obs.shape[1] != self.obs_dim):
+            raise ValueError(f"observation must have shape ({self.obs_dim},) or (B, {self.obs_dim}), "
+                             f"got {obs.shape}")
+        batch = obs[None] if single else obs
+        B = batch.shape[0]
+        if episode_start is None:
+            starts = torch.zeros(B, dtype=torch.bool)
+        else:
+            starts = torch.as_tensor(np.asarray(episode_start, dtype=bool).reshape(-1))
+            if starts.numel() != B:
+                starts = torch.ones(B, dtype=torch.bool)
+        with torch.no_grad():
+            u = self._act(torch.as_tensor(batch, device=self.device), starts)
+        space = self.action_space
+        assert isinstance(space, spaces.Box)
+        actions = u.detach().cpu().numpy().reshape((-1, *space.shape))
+        actions = np.clip(actions, space.low, space.high).astype(space.dtype)
+        return (actions[0] if single else actions), state
+
+    # ------------------------------------------------------------------ persistence
+
+    def get_extra_state(self) -> dict[str, Any]:
+        """Model, learned reward/termination and planner state (tensors and plain data only)."""
+        return {
+            "fitted": self.fitted,
+            "model": self.model.state_dict() if self.fitted else None,
+            "learned_reward": None if self.learned_reward is None or not self.fitted
+            else self.learned_reward.state_dict(),
+            "learned_termination": None if self.learned_termination is None
+            else self.learned_termination.state_dict(),
+            "generator": self.generator.get_state(),
+            "planner": self._planner_state(),
+        }
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        """Restores :meth:`get_extra_state`."""
+        self.fitted = bool(state["fitted"])
+        if state["model"] is not None:
+            self.model.load_state_dict(state["model"])
+        if state["learned_reward"] is not None and self.learned_reward is not None:
+            self.learned_reward.load_state_dict(state["learned_reward"])
+        if state["learned_termination"] is not None:
+            self.learned_termination = LearnedTermination(self.obs_dim, seed=self.seed_value)
+            self.learned_termination.load_state_dict(state["learned_termination"])
+        self.generator.set_state(state["generator"])
+        self._load_planner_state(state["planner"])
+
+
+# --------------------------------------------------------------------------------------------
+# the algorithm
+# --------------------------------------------------------------------------------------------
+
+
+class ModelBasedAlgorithm(OffPolicyAlgorithm):
+    """The lecture's loop as an SB3 algorithm: random steps, then fit the model and plan.
+
+    Args:
+        env: env id, env or VecEnv.
+        policy_kwargs: the policy's settings (plain data: they are saved as JSON).
+        learning_starts: uniform-random steps before the first fit.
+        refit_every: refit the model every this many env steps (summed over parallel envs).
+        buffer_size: replay buffer capacity (transitions per env).
+        tensorboard_log, verbose, device, seed: as in SB3.
+        policy: the policy class (SB3's ``load`` passes it; leave it to the subclass).
+    """
+
+    policy_class_default: ClassVar[type[PlannerPolicy]]
+    policy: PlannerPolicy
+
+    def __init__(self, env: GymEnv | str | None, policy_kwargs: dict[str, Any] | None = None,
+                 learning_starts: int = 200, refit_every: int = 50, buffer_size: int = 1_000_000,
+                 tensorboard_log: str | None = None, verbose: int = 0, device: torch.device | str = "auto",
+                 seed: int | None = None, policy: Any = None, _init_setup_model: bool = True) -> None:
+        if refit_every < 1 or learning_starts < 0:
+            raise ValueError(f"need refit_every >= 1 and learning_starts >= 0, got {refit_every}, "
+                             f"{learning_starts}")
+        policy_class = policy if isinstance(policy, type) else self.policy_class_default
+        super().__init__(
+            policy_class, env,  # type: ignore[arg-type]
+            learning_rate=0.0, buffer_size=buffer_size, learning_starts=learning_starts, batch_size=256,
+            train_freq=(int(refit_every), "step"), gradient_steps=1,
+            policy_kwargs=_jsonable(policy_kwargs or {}), tensorboard_log=tensorboard_log,
+            verbose=verbose, device=device, support_multi_env=True, seed=seed, sde_support=False,
+            supported_action_spaces=(spaces.Box,),
+        )
+        self.refit_every = int(refit_every)
+        self.agent_class = type(self).__name__
+        self.env_id: str | None = None
+        self.spaces_spec: dict[str, Any] | None = None
+        if self.env is not None:
+            spec = self.env.get_attr("spec", 0)[0]
+            self.env_id = spec.id if spec is not None else None
+            self.spaces_spec = spaces_spec(self.observation_space, self.action_space)
+        if _init_setup_model:
+            self._setup_model()
+
+    def _setup_model(self) -> None:
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        self.replay_buffer_class = ReplayBuffer
+        if self.replay_buffer is None:
+            self.replay_buffer = ReplayBuffer(self.buffer_size, self.observation_space, self.action_space,
+                                              device="cpu", n_envs=self.n_envs)
+        kwargs = {k: v for k, v in self.policy_kwargs.items() if k != "device"}
+        self.policy = self.policy_class(  # type: ignore[assignment]
+            self.observation_space, self.action_space, self.lr_schedule, env_id=self.env_id,
+            seed=self.seed, device=self.device, **kwargs)
+        self.policy = self.policy.to(self.device)
+        self.train_freq = (self.refit_every, "step")
+        self._convert_train_freq()
+
+    # ------------------------------------------------------------------ the loop
+
+    def _sample_action(self, learning_starts: int, action_noise: Any = None,
+                       n_envs: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        if self.num_timesteps < learning_starts or not self.policy.ready:
+            unscaled = np.array([self.action_space.sample() for _ in range(n_envs)])
+        else:
+            assert self._last_obs is not None
+            unscaled, _ = self.policy.predict(self._last_obs, episode_start=self._last_episode_starts)
+            for key, value in self.policy.last_plan.items():
+                self.logger.record_mean(f"plan/{key}", value)
+        scaled = self.policy.scale_action(unscaled)
+        return self.policy.unscale_action(scaled), scaled
+
+    def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any,
+                          reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        self._last_episode_starts = np.asarray(dones, dtype=bool).copy()
+
+    def train(self, gradient_steps: int, batch_size: int) -> None:
+        """Refits the model on every transition in the replay buffer and logs ``model/...``."""
+        assert self.replay_buffer is not None
+        assert isinstance(self.action_space, spaces.Box)
+        data = buffer_transitions(self.replay_buffer, self.action_space)
+        t0 = time.perf_counter()
+        try:
+            metrics = self.policy.fit(data)
+        except DataError as err:
+            warnings.warn(f"{type(self).__name__}: model fit skipped at {self.num_timesteps} steps: {err}",
+                          stacklevel=2)
+            return
+        bad = [k for k, v in metrics.items() if not math.isfinite(v)]
+        if bad:
+            raise PlanningError(f"{type(self).__name__}: the model fit diverged "
+                                f"(non-finite {', '.join(bad)})")
+        self.logger.record("model/fit_time_s", time.perf_counter() - t0)
+        self.logger.record("model/n_transitions", len(data))
+        for key, value in metrics.items():
+            self.logger.record(f"model/{key}", value)
+        self._n_updates += 1
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def fit_model(self) -> dict[str, float]:
+        """Fits the model on the replay buffer now (e.g. after ``load_replay_buffer``)."""
+        assert self.replay_buffer is not None and isinstance(self.action_space, spaces.Box)
+        return self.policy.fit(buffer_transitions(self.replay_buffer, self.action_space))
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = False) -> tuple[np.ndarray, Any]:
+        """SB3's ``predict``: the planned action(s) for ``observation (d,)`` or ``(B, d)``."""
+        return self.policy.predict(observation, state, episode_start, deterministic)
+
+    # ------------------------------------------------------------------ persistence
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "train_freq", "lr_schedule", "replay_buffer_class",
+                "ep_info_buffer", "ep_success_buffer", "_last_obs", "_last_original_obs",
+                "_last_episode_starts", "action_noise"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy"], []
+
+    @classmethod
+    def load(cls: type[SelfMB], path: str | pathlib.Path | io.BufferedIOBase, env: GymEnv | str | None = None,
+             device: torch.device | str = "auto", custom_objects: dict[str, Any] | None = None,
+             print_system_info: bool = False, force_reset: bool = True, **kwargs: Any) -> SelfMB:
+        """SB3's ``load``, without unpickling anything from the file.
+
+        Every item SB3 would deserialise with cloudpickle is replaced: the spaces are rebuilt from
+        their saved bounds, the policy class is this agent's, the rest (last observations,
+        episode buffers) is reset. Weights are loaded with ``torch.load(weights_only=True)``.
+        """
+        safe = safe_load_objects(path, cls.policy_class_default, cls.__name__)
+        safe.update(custom_objects or {})
+        if isinstance(env, str):
+            env = gym.make(env)
+        model = super().load(path, env=env, device=device, custom_objects=safe,
+                             print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+        return model
+
+
+def spaces_spec(observation_space: spaces.Space[Any], action_space: spaces.Space[Any]) -> dict[str, Any]:
+    """Plain-data bounds of both (Box) spaces; keep it as an attribute so that it is saved."""
+    return {"observation": _box_spec(observation_space), "action": _box_spec(action_space)}
+
+
+def safe_load_objects(path: str | pathlib.Path | io.BufferedIOBase, policy_class: type[BasePolicy],
+                      agent_name: str) -> dict[str, Any]:
+    """``custom_objects`` for SB3's ``load`` that leave nothing to be unpickled.
+
+    Every item of the zip's ``data`` that SB3 would deserialise with cloudpickle is replaced:
+    ``observation_space`` / ``action_space`` by Boxes rebuilt from the saved ``spaces_spec``,
+    ``policy_class`` by ``policy_class``, the rest (last observations, schedules, episode
+    buffers) by None, which SB3 resets on the next ``learn``.
+
+    Raises:
+        ValueError: if the file has no ``spaces_spec`` (it was not saved by one of our agents).
+    """
+    raw = _zip_data(path)
+    saved_by = raw.get("agent_class")
+    if saved_by is not None and saved_by != agent_name:
+        raise ValueError(f"{path} holds a {saved_by}, not a {agent_name}")
+    safe: dict[str, Any] = {key: None for key, value in raw.items()
+                            if isinstance(value, dict) and ":serialized:" in value}
+    spec = raw.get("spaces_spec")
+    if not isinstance(spec, dict):
+        raise ValueError(f"{path} was not saved by a {agent_name} (it has no spaces_spec)")
+    safe.update(observation_space=_box(spec["observation"]), action_space=_box(spec["action"]),
+                policy_class=policy_class)
+    return safe
+
+
+def _zip_data(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
+    """The plain JSON of an SB3 zip's ``data`` entry (nothing is deserialised)."""
+    if isinstance(path, (str, pathlib.Path)):
+        p = pathlib.Path(path)
+        if not p.exists() and p.with_suffix(".zip").exists():
+            p = p.with_suffix(".zip")
+        with zipfile.ZipFile(p) as archive:
+            text = archive.read("data").decode()
+    else:
+        pos = path.tell()
+        with zipfile.ZipFile(path) as archive:
+            text = archive.read("data").decode()
+        path.seek(pos)
+    data = json.loads(text)
+    if not isinstance(data, dict):
+        raise ValueError("the file's data entry is not a JSON object")
+    return data
+
+
+__all__ = ["ModelBasedAlgorithm", "PlannerPolicy", "PlanningError", "buffer_transitions", "env_functions",
+           "safe_load_objects", "spaces_spec"]
