@@ -21,10 +21,10 @@ $(STAMP): requirements.txt setup.cfg pyproject.toml
 	$(PY) -m pip check
 	touch $(STAMP)
 
-# A short SAC run on the lecture's swing-up (8,000 steps: about 3 minutes on 2 cores).
+# PETS on the lecture's swing-up: 600 env steps (3 episodes), then 2 evaluation episodes.
 train: $(STAMP)
-	$(PY) scripts/train.py --algo sac --env mbrl/PendulumSwingUp-v0 --total-timesteps 8000 \
-		--eval-freq 2000 --seed 0 --tensorboard-log runs --json-summary runs/last_summary.json
+	$(PY) scripts/train.py --algo pets --env mbrl/PendulumSwingUp-v0 --total-timesteps 600 \
+		--eval-freq 0 --eval-episodes 2 --seed 0 --tensorboard-log runs --json-summary runs/last_summary.json
 
 test: $(STAMP)
 	$(PY) -m pytest -q

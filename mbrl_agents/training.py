@@ -258,7 +258,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
         if run.total_timesteps > 0:
             model.learn(
                 total_timesteps=run.total_timesteps,
-                callback=CallbackList([save_cfg, eval_cb]),
+                callback=CallbackList([save_cfg, eval_cb, _PrintEpisodes(config.verbose)]),
                 tb_log_name=_run_name(config),
                 progress_bar=config.progress_bar,
             )
@@ -275,7 +275,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
                 model.logger.record("eval/mean_reward", records[-1]["return_mean"])
                 model.logger.dump(model.num_timesteps)
             _print_eval(config.verbose, records[-1])
-    run_dir = save_cfg.run_dir
+    run_dir = save_cfg.run_dir if config.tensorboard_log else None  # else SB3 logs to a temp dir
     if config.save_path:
         model.save(config.save_path)
         _write_yaml(Path(config.save_path).with_suffix(".config.yml"), run.resolved)
@@ -312,6 +312,24 @@ def _print_eval(verbose: int, record: Mapping[str, Any]) -> None:
     if verbose:
         print(f"eval @ {record['timesteps']:>7d} steps: return {record['return_mean']:9.1f}"
               f" +/- {record['return_std']:.1f}", flush=True)
+
+
+class _PrintEpisodes(BaseCallback):
+    """Prints the return of every finished training episode (from SB3's Monitor) as one line."""
+
+    def __init__(self, verbose: int) -> None:
+        super().__init__(verbose)
+        self.episodes = 0
+
+    def _on_step(self) -> bool:
+        if self.verbose:
+            for info in self.locals.get("infos", []):
+                ep = info.get("episode")
+                if ep is not None:
+                    self.episodes += 1
+                    print(f"episode {self.episodes:>4d} @ {self.num_timesteps:>7d} steps: return "
+                          f"{float(ep['r']):9.1f} ({int(ep['l'])} steps)", flush=True)
+        return True
 
 
 class _PrintEval(BaseCallback):

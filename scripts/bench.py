@@ -21,6 +21,8 @@ Sections:
                    batched fit vs 5 sequential single-member fits (target >= 3x), predict_members
                    throughput on (500, 20), held-out one-step RMSE / z-variance and 30-step open-loop
                    rollout error (small config E=3, 64x64, 2,000 transitions).
+    agents         decision time of the model-based agents (PETS, iLQR) on a fitted ensemble, ours and
+                   at mbrl-lib's PETS sizes, with FLOPs per decision and the fraction of measured peak.
     models_gp      GP fit (N=300, D=5, E=4; target <= 2 s), one moment-matching step (<= 2 ms), a
                    40-step moment-matched trajectory plus gradient (<= 0.2 s), and fit time vs N,
                    exact and sparse (M=200), with the plot ``gp_fit_vs_n.png``.
@@ -881,6 +883,113 @@ def _plot_fit_vs_n(path: Path, curves: dict[str, tuple[list[int], list[float]]],
     plt.close(fig)
 
 
+def _peak_gflops(quick: bool) -> float:
+    """Measured float32 matmul throughput of this core (GFLOP/s): the 'peak' for fractions."""
+    import torch
+
+    n = 256 if quick else 1024
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    t = _median_time(lambda: a @ b, 3 if quick else 7)
+    return 2 * n**3 / t / 1e9
+
+
+def _mlp_flops(widths: Sequence[int]) -> int:
+    """Multiply-adds x 2 of one row through an MLP with these layer widths (input ... output)."""
+    return 2 * sum(a * b for a, b in zip(widths[:-1], widths[1:], strict=False))
+
+
+#: Decision configurations of the agents benchmark: ours, and mbrl-lib's shipped pendulum PETS
+#: planner sizes run on our code (population 350 x 20 particles, horizon 15, 5 CEM iterations,
+#: a 7 x 4 x 200 ensemble), and the cut one (280 x 5) the issue quotes.
+AGENT_DECISIONS: tuple[dict[str, Any], ...] = (
+    {"config": "ours (PETS default)", "agent": "pets", "planner": "icem", "population": 200, "iterations": 3,
+     "particles": 5, "horizon": 40, "members": 5, "hidden": (64, 64, 64)},
+    {"config": "mbrl-lib sizes", "agent": "pets", "planner": "cem", "population": 350, "iterations": 5,
+     "particles": 20, "horizon": 15, "members": 7, "hidden": (200, 200, 200, 200), "mbrl_lib_s": (3.7, 4.2)},
+    {"config": "mbrl-lib cut", "agent": "pets", "planner": "cem", "population": 280, "iterations": 5,
+     "particles": 5, "horizon": 15, "members": 7, "hidden": (200, 200, 200, 200), "mbrl_lib_s": (0.42, 0.42)},
+    {"config": "ours (iLQR default)", "agent": "ilqr", "horizon": 40, "iterations": 2, "replan_every": 1,
+     "members": 5, "hidden": (64, 64, 64)},
+    {"config": "ours (iLQR, tube)", "agent": "ilqr", "horizon": 40, "iterations": 2, "replan_every": 4,
+     "members": 5, "hidden": (64, 64, 64)},
+)
+
+
+def bench_agents(opts: Opts) -> list[Row]:
+    """Decision time of the model-based agents on a fitted ensemble (swing-up data, float32 plans).
+
+    Each configuration fits its ensemble on 400 random swing-up transitions (sincos
+    observations), then runs the agent's ``predict`` in closed loop on the real env for 30 steps
+    (warm-started); the median and 90th percentile are over those decisions. FLOPs per decision
+    count the ensemble's matrix products (2 x multiply-adds) over every rollout row the planner
+    evaluates (samples x particles x horizon, plus the returned plan's rollout); the fraction is
+    of the measured single-core float32 matmul throughput. mbrl-lib's times are the ones measured
+    on this machine and quoted in the issue (mbrl-lib is not installed here).
+    """
+    import gymnasium as gym
+
+    import mbrl_agents  # noqa: F401
+    from mbrl_agents.agents import ILQR, PETS
+
+    peak = _peak_gflops(opts.quick)
+    rows: list[Row] = []
+    steps = 4 if opts.quick else 30
+    for cfg in AGENT_DECISIONS:
+        ens = {"members": cfg["members"], "hidden": list(cfg["hidden"]), "epochs": 2 if opts.quick else 50,
+               "batch_size": 32}
+        common = {"seed": 0, "learning_starts": 400, "refit_every": 400, "horizon": cfg["horizon"],
+                  "ensemble": ens}
+        if cfg["agent"] == "pets":
+            pop = min(cfg["population"], 40) if opts.quick else cfg["population"]
+            particles = cfg["particles"] if not opts.quick else cfg["members"]
+            agent: Any = PETS("mbrl/PendulumSwingUp-v0", planner=cfg["planner"], population=pop,
+                              iterations=cfg["iterations"], particles=particles,
+                              planner_config={"num_elites": max(2, pop // 10)}, **common)
+        else:
+            agent = ILQR("mbrl/PendulumSwingUp-v0", max_iterations=cfg["iterations"],
+                         replan_every=cfg["replan_every"], **common)
+        agent.learn(400)
+        agent.fit_model()
+        env = gym.make("mbrl/PendulumSwingUp-v0")
+        obs, _ = env.reset(seed=1)
+        times, replans, start = [], [], True
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            action, _ = agent.predict(obs[None], episode_start=[start])
+            times.append(1e3 * (time.perf_counter() - t0))
+            replans.append(agent.policy.last_plan.get("replanned", 1.0))
+            start = False
+            obs, *_ = env.step(action[0])
+        times = times[2:]
+        widths = [agent.policy.model.transform.input_dim, *cfg["hidden"], 2 * agent.policy.obs_dim]
+        row: Row = {"config": cfg["config"], "agent": cfg["agent"], "horizon": cfg["horizon"],
+                    "members": cfg["members"], "hidden": "x".join(map(str, cfg["hidden"])),
+                    "median_ms": statistics.median(times),
+                    "p90_ms": sorted(times)[int(0.9 * (len(times) - 1))]}
+        if cfg["agent"] == "pets":
+            # every model row (sample x particle x step) runs through one member's network
+            flops = agent.policy.last_plan["model_rows"] * _mlp_flops(widths)
+            row.update(planner=cfg["planner"], population=pop, particles=particles,
+                       iterations=cfg["iterations"], flops_per_decision=float(flops),
+                       gflops_per_s=flops / (row["median_ms"] / 1e3) / 1e9,
+                       fraction_of_peak=flops / (row["median_ms"] / 1e3) / 1e9 / peak)
+            if "mbrl_lib_s" in cfg:
+                row["mbrl_lib_ms"] = 1e3 * cfg["mbrl_lib_s"][0]
+        else:
+            row.update(iterations=cfg["iterations"], replan_every=cfg["replan_every"],
+                       replan_median_ms=statistics.median([t for t, r in zip(times, replans[2:], strict=True)
+                                                           if r] or [float("nan")]),
+                       target_median_ms=TARGET_MS, meets_target=row["median_ms"] <= TARGET_MS)
+        row["peak_gflops"] = peak
+        rows.append(row)
+    ours = next(r for r in rows if r["config"] == "ours (PETS default)")
+    for r in rows:
+        if "mbrl_lib_ms" in r:
+            r["ours_default_speedup_vs_mbrl_lib"] = r["mbrl_lib_ms"] / ours["median_ms"]
+            r["same_sizes_speedup_vs_mbrl_lib"] = r["mbrl_lib_ms"] / r["median_ms"]
+    return rows
+
+
 SECTIONS: dict[str, Callable[[Opts], list[Row]]] = {
     "envs": bench_envs,
     "ilqr_mpc": bench_ilqr_mpc,
@@ -890,6 +999,7 @@ SECTIONS: dict[str, Callable[[Opts], list[Row]]] = {
     "peers": bench_peers,
     "models_ensemble": bench_models_ensemble,
     "models_gp": bench_models_gp,
+    "agents": bench_agents,
 }
 
 
@@ -917,6 +1027,10 @@ REPORT_FIELDS: dict[str, tuple[str, ...]] = {
                         "holdout_z_var_velocity", "rollout_rmse_angle", "rollout_rmse_velocity"),
     "models_gp": ("part", "kind", "N", "M", "iterations", "fit_s", "ms", "seconds", "ms_per_iteration",
                   "target_s", "target_ms", "meets_target"),
+    "agents": ("config", "agent", "planner", "population", "particles", "iterations", "horizon", "members",
+               "hidden", "replan_every", "median_ms", "p90_ms", "replan_median_ms", "flops_per_decision",
+               "gflops_per_s", "fraction_of_peak", "mbrl_lib_ms", "ours_default_speedup_vs_mbrl_lib",
+               "same_sizes_speedup_vs_mbrl_lib", "target_median_ms", "meets_target"),
 }
 
 

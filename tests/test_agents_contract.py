@@ -238,6 +238,7 @@ def test_a_diverging_model_gives_a_clear_error(trained: tuple[str, Any],
             return nan, nan
 
         monkeypatch.setattr(model, "predict", nan_predict)
+        monkeypatch.setattr(model, "predict_mean", lambda x, u: nan_predict(x, u)[0])
         monkeypatch.setattr(model, "sample_particles", lambda x, u, g=None: nan_predict(x, u)[0])
         agent.policy.reset_planner()
     with pytest.raises((PlanningError, ValueError), match="non-finite|NaN"):
@@ -273,3 +274,14 @@ def test_early_terminations_are_learned_and_planned_with() -> None:
     assert agent.policy.has_termination  # random actions topple the pole within ~10 steps
     obs = agent.get_env().reset()
     assert agent.predict(obs)[0].shape == (1, 1)
+
+
+def test_the_known_reward_follows_the_env_kwargs() -> None:
+    """The swing-up with angle observations: the reward must read the angle, not (cos, sin)."""
+    env = gym.make("mbrl/PendulumSwingUp-v0", obs="angle")
+    agent = PETS(env, seed=0, **AGENTS["pets"][2])
+    assert agent.env_kwargs == {"obs": "angle"}
+    hanging, upright = torch.tensor([[np.pi, 0.0]]), torch.tensor([[0.0, 0.0]])
+    u = torch.zeros(1, 1)
+    assert float(agent.policy.reward(upright, u)) == 0.0
+    assert float(agent.policy.reward(hanging, u)) == pytest.approx(-np.pi**2)

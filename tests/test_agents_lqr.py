@@ -55,3 +55,19 @@ def test_time_index_follows_episode_starts() -> None:
     np.testing.assert_allclose(a0, pol.k[0].numpy()[None], atol=1e-6)
     np.testing.assert_allclose(a1, pol.k[1].numpy()[None], atol=1e-6)
     np.testing.assert_array_equal(a0, a0_again)
+
+
+def test_lqr_agent_within_one_percent_of_true_model_lqr_after_200_steps() -> None:
+    """The issue's target, measured: the same evaluation episodes, learned vs true matrices."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    agent = LQR("mbrl/LinearQuadratic-v0", seed=0)  # shipped defaults: 100 random steps, refit every 50
+    agent.learn(200)
+    env_id = "mbrl/LinearQuadratic-v0"
+    learned, _ = evaluate_policy(agent, make_vec_env(env_id, seed=7), n_eval_episodes=5)
+    A, B, c, Q, R = _true()
+    truth = finite_horizon_lqr(A, B, Q, R, 100, c=c)
+    agent.policy.K, agent.policy.k = truth.K, truth.k
+    true_return, _ = evaluate_policy(agent, make_vec_env(env_id, seed=7), n_eval_episodes=5)
+    assert abs(learned - true_return) <= 0.01 * abs(true_return), (learned, true_return)

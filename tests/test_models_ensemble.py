@@ -259,3 +259,20 @@ def test_sample_particles_is_tsinf_by_reshape(tiny: GaussianEnsemble) -> None:
     assert E > 1
     with pytest.raises(ValueError, match="multiple"):
         tiny.sample_particles(x[..., :1, :], u[..., :1, :])
+
+
+def test_predict_mean_equals_predict(tiny: GaussianEnsemble) -> None:
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(5, 7, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    u = torch.randn(5, 7, 1, generator=g, dtype=torch.float64)
+    fast = tiny.predict_mean(x, u)
+    torch.testing.assert_close(fast, tiny.predict(x, u)[0])
+    (gf,) = torch.autograd.grad(fast.sum(), x)
+    (gp,) = torch.autograd.grad(tiny.predict(x, u)[0].sum(), x)
+    torch.testing.assert_close(gf, gp)
+    saved = tiny.elites
+    try:
+        tiny.elites = saved[:2]
+        torch.testing.assert_close(tiny.predict_mean(x, u), tiny.predict(x, u)[0])
+    finally:
+        tiny.elites = saved

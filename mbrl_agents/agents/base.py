@@ -64,12 +64,18 @@ class PlanningError(RuntimeError):
 # --------------------------------------------------------------------------------------------
 
 
-def env_functions(env_id: str | None) -> tuple[RewardFn | None, TerminationFn | None]:
-    """The exact torch reward and termination of a registered env (None where it has none)."""
+def env_functions(env_id: str | None, env_kwargs: dict[str, Any] | None = None
+                  ) -> tuple[RewardFn | None, TerminationFn | None]:
+    """The exact torch reward and termination of a registered env (None where it has none).
+
+    Args:
+        env_id: the Gymnasium id (None: nothing is known).
+        env_kwargs: the constructor arguments the env was made with (e.g. ``obs="angle"``).
+    """
     if env_id is None:
         return None, None
     try:
-        env = gym.make(env_id)
+        env = gym.make(env_id, **(env_kwargs or {}))
     except Exception:  # an id we cannot make here: learn both
         return None, None
     try:
@@ -128,6 +134,7 @@ class PlannerPolicy(BasePolicy):
         action_space: a Box.
         lr_schedule: unused (SB3's signature).
         env_id: the Gymnasium id, for the env's exact reward and termination (None: learn them).
+        env_kwargs: the env's constructor arguments (its reward may depend on them).
         seed: seeds the model fits and the planner's generator.
         device: torch device of models and planning.
         reward: settings of the learned reward (used only when the env exports none).
@@ -135,7 +142,8 @@ class PlannerPolicy(BasePolicy):
     """
 
     def __init__(self, observation_space: spaces.Space[Any], action_space: spaces.Space[Any],
-                 lr_schedule: Any = None, *, env_id: str | None = None, seed: int | None = 0,
+                 lr_schedule: Any = None, *, env_id: str | None = None,
+                 env_kwargs: dict[str, Any] | None = None, seed: int | None = 0,
                  device: str | torch.device = "cpu", reward: dict[str, Any] | None = None,
                  horizon: int = 30, **_: Any) -> None:
         super().__init__(observation_space, action_space, squash_output=False)
@@ -152,7 +160,7 @@ class PlannerPolicy(BasePolicy):
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         # a parameter-less anchor, so that SB3's ``policy.device`` follows ``.to(device)``
         self._anchor = nn.Parameter(torch.empty(0, device=torch.device(device)), requires_grad=False)
-        self.known_reward, self.known_termination = env_functions(env_id)
+        self.known_reward, self.known_termination = env_functions(env_id, env_kwargs)
         self.learned_reward: LearnedReward | None = None
         if self.known_reward is None:
             self.learned_reward = LearnedReward(self.obs_dim, self.act_dim,
@@ -366,7 +374,8 @@ class ModelBasedAlgorithm(OffPolicyAlgorithm):
         env: env id, env or VecEnv.
         policy_kwargs: the policy's settings (plain data: they are saved as JSON).
         learning_starts: uniform-random steps before the first fit.
-        refit_every: refit the model every this many env steps (summed over parallel envs).
+        refit_every: refit the model every this many steps of the (vectorised) env, i.e. every
+            ``refit_every * n_envs`` transitions.
         buffer_size: replay buffer capacity (transitions per env).
         tensorboard_log, verbose, device, seed: as in SB3.
         policy: the policy class (SB3's ``load`` passes it; leave it to the subclass).
@@ -395,9 +404,16 @@ class ModelBasedAlgorithm(OffPolicyAlgorithm):
         self.agent_class = type(self).__name__
         self.env_id: str | None = None
         self.spaces_spec: dict[str, Any] | None = None
+        self.env_kwargs: dict[str, Any] = {}
         if self.env is not None:
             spec = self.env.get_attr("spec", 0)[0]
             self.env_id = spec.id if spec is not None else None
+            kwargs = dict(spec.kwargs) if spec is not None else {}
+            try:
+                json.dumps(kwargs)
+            except TypeError:  # not plain data: the env's functions cannot be rebuilt from the id
+                self.env_id, kwargs = None, {}
+            self.env_kwargs = kwargs
             self.spaces_spec = spaces_spec(self.observation_space, self.action_space)
         if _init_setup_model:
             self._setup_model()
@@ -412,7 +428,7 @@ class ModelBasedAlgorithm(OffPolicyAlgorithm):
         kwargs = {k: v for k, v in self.policy_kwargs.items() if k != "device"}
         self.policy = self.policy_class(  # type: ignore[assignment]
             self.observation_space, self.action_space, self.lr_schedule, env_id=self.env_id,
-            seed=self.seed, device=self.device, **kwargs)
+            env_kwargs=self.env_kwargs, seed=self.seed, device=self.device, **kwargs)
         self.policy = self.policy.to(self.device)
         self.train_freq = (self.refit_every, "step")
         self._convert_train_freq()

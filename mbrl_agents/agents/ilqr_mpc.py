@@ -56,7 +56,7 @@ class ILQRPolicy(EnsemblePolicy):
 
     def mean_step(self, x: Tensor, u: Tensor) -> Tensor:
         """The ensemble's mean next observation (differentiable)."""
-        return self.model.predict(x, u)[0]
+        return self.model.predict_mean(x, u)
 
     def _solve(self, x0: Tensor, U0: Tensor) -> PlanResult:
         return ilqr(self.with_termination(self.mean_step), self.cost, x0, U0, self.config)

@@ -22,10 +22,12 @@ from mbrl_agents.models.data import Transitions
 from mbrl_agents.models.ensemble import EnsembleConfig, GaussianEnsemble
 
 PLANNERS: dict[str, Any] = {"icem": (icem, ICEMConfig), "cem": (cem, CEMConfig), "mppi": (mppi, MPPIConfig)}
-#: The ensemble PETS agents use unless told otherwise: PETS' 5 members, but 3 x 128 units --
-#: the pendulums need no more, and every unit costs planning time.
-DEFAULT_ENSEMBLE: dict[str, Any] = {"members": 5, "hidden": (128, 128, 128), "epochs": 100,
-                                    "min_logvar_init": -15.0}
+#: The ensemble the agents use unless told otherwise: PETS' 5 members, but 3 x 64 units (the
+#: pendulums need no more, and every unit costs planning time), and minibatches of 32 with up to
+#: 200 epochs and patience 20 -- with a few hundred transitions, PETS' batches of 256 give only
+#: one or two gradient steps per epoch, and the model stays far from converged.
+DEFAULT_ENSEMBLE: dict[str, Any] = {"members": 5, "hidden": (64, 64, 64), "batch_size": 32, "epochs": 200,
+                                    "patience": 20, "min_logvar_init": -15.0}
 
 
 def ensemble_config(overrides: dict[str, Any] | None, seed: int, device: torch.device) -> EnsembleConfig:
@@ -104,15 +106,17 @@ class PETSPolicy(EnsemblePolicy):
         self.mid = (0.5 * (self.u_low + self.u_high)).to(self.dtype)
         self._U: Tensor | None = None
         self._elites: Tensor | None = None
+        self._rows = 0
 
     def reset_planner(self) -> None:
         self._U, self._elites = None, None
 
     def step(self, x: Tensor, u: Tensor) -> Tensor:
         """One model step of the planner's rollouts (TS-infinity particles or the mean)."""
+        self._rows += x.shape[:-1].numel()
         if self.particles > 1:
             return self.model.sample_particles(x, u, self.generator)
-        return self.model.predict(x, u)[0]
+        return self.model.predict_mean(x, u)
 
     def _plan(self, obs: Tensor, starts: Tensor) -> tuple[Tensor, dict[str, float]]:
         B, H, m = obs.shape[0], self.horizon, self.act_dim
@@ -126,14 +130,15 @@ class PETSPolicy(EnsemblePolicy):
                 U0[starts] = fresh[starts]
                 elites = None
         kwargs: dict[str, Any] = {"generator": self.generator}
+        self._rows = 0
         if self.planner_name == "icem":
             kwargs["elites"] = elites
         result = self.solver(self.with_termination(self.step), self.cost, x0, U0, self.config, **kwargs)
         self._U = shift(result.U, 1)
         if self.planner_name == "icem":
             self._elites = shift(result.info["elites"], 1)
-        info = {"iterations": float(result.iterations),
-                "predicted_return": float(-result.cost.mean())}
+        info = {"iterations": float(result.iterations), "predicted_return": float(-result.cost.mean()),
+                "model_rows": float(self._rows)}
         return result.U[:, 0].to(torch.float64), info
 
     def _planner_state(self) -> dict[str, Any]:
@@ -165,7 +170,7 @@ class PETS(ModelBasedAlgorithm):
 
     policy_class_default = PETSPolicy
 
-    def __init__(self, env: Any, horizon: int = 30, planner: str = "icem", population: int = 300,
+    def __init__(self, env: Any, horizon: int = 30, planner: str = "icem", population: int = 100,
                  iterations: int = 3, particles: int = 5,
                  ensemble: EnsembleConfig | dict[str, Any] | None = None,
                  planner_config: dict[str, Any] | None = None, learning_starts: int = 200,

@@ -381,6 +381,31 @@ class GaussianEnsemble:
         mean, epi, alea = self.predict_decomposed(x, u)
         return mean, epi + alea
 
+    def predict_mean(self, x: Tensor, u: Tensor) -> Tensor:
+        """The elite mixture's mean ``(..., n)`` only: :meth:`predict`'s mean at a fraction of the cost.
+
+        Skips the variance heads (only the mean half of the last layer is evaluated) and the
+        variance bookkeeping: the hot path of planners on the mean model (iLQR). Differentiable.
+        """
+        self._check_fitted()
+        z, batch = self._inputs(x, u)
+        net, n = self.net, self.n
+        el = self.elites
+        every = len(el) == self.members
+        h = z.expand(len(el), *z.shape)
+        last = len(net.weights) - 1
+        for i, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
+            if not every:
+                w, b = w[el], b[el]
+            if i == last:
+                w, b = w[..., :n], b[..., :n]
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = net.act(h)
+        mu = h.mean(0).reshape(*batch, n).to(x.device, x.dtype)
+        t = self.transform
+        return x + mu * t.out_std.to(mu) + t.out_mean.to(mu)
+
     def _predict_rows(self, x: Tensor, u: Tensor, member: Tensor) -> tuple[Tensor, Tensor]:
         """Each row through its own member only: ``member (...)`` indices, batch shape of ``x``/``u``.
 
