@@ -285,3 +285,16 @@ def test_the_known_reward_follows_the_env_kwargs() -> None:
     u = torch.zeros(1, 1)
     assert float(agent.policy.reward(upright, u)) == 0.0
     assert float(agent.policy.reward(hanging, u)) == pytest.approx(-np.pi**2)
+
+
+def test_ilqr_plans_on_a_gp_too(tmp_path: Path) -> None:
+    agent = ILQR("Pendulum-v1", seed=0, model="gp", gp={"iterations": 5}, horizon=5, max_iterations=1,
+                 learning_starts=30, refit_every=30)
+    agent.learn(STEPS)
+    assert type(agent.policy.model).__name__ == "GPDynamics" and agent.policy.ready
+    obs = agent.get_env().reset()
+    agent.save(tmp_path / "gp")
+    expected = agent.predict(obs)[0]
+    np.testing.assert_array_equal(ILQR.load(tmp_path / "gp").predict(obs)[0], expected)
+    with pytest.raises(ValueError, match="unknown model"):
+        ILQR("Pendulum-v1", model="forest")

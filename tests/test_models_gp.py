@@ -249,3 +249,30 @@ def test_propagated_trajectory_is_finite_and_differentiable() -> None:
     (m.square().sum() + S.trace()).backward()
     assert bool(torch.isfinite(m).all() and torch.isfinite(S).all() and torch.isfinite(K.grad).all())
     assert bool((torch.linalg.eigvalsh(S) > 0).all())
+
+
+def test_gp_dynamics_is_a_forward_model_of_the_pendulum() -> None:
+    from envs.pendulum_swingup import dynamics
+    from mbrl_agents.models import ForwardModel, GPDynamics, Transitions
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.stack((torch.rand(300, generator=g, dtype=torch.float64) * 6 - 3,
+                     torch.rand(300, generator=g, dtype=torch.float64) * 8 - 4), -1)
+    u = torch.rand(300, 1, generator=g, dtype=torch.float64) * 6 - 3
+    nxt = dynamics(x, u)
+    data = Transitions(x, u, nxt, torch.zeros(300, dtype=torch.float64), torch.zeros(300, dtype=torch.bool))
+    model = GPDynamics(2, 1, GPConfig(iterations=30))
+    assert isinstance(model, ForwardModel)
+    metrics = model.fit(data.index(torch.arange(250)))
+    assert metrics["log_ml_after"] > metrics["log_ml_before"]
+    held = data.index(torch.arange(250, 300))
+    mean, var = model.predict(held.obs, held.act)
+    delta_std = (held.next_obs - held.obs).std(0)
+    rmse = (mean - held.next_obs).pow(2).mean(0).sqrt()
+    assert bool((rmse < 0.05 * delta_std).all()), rmse / delta_std
+    assert bool((var > 0).all()) and mean.shape == (50, 2)
+    clone = GPDynamics(2, 1)
+    clone.load_state_dict(model.state_dict())
+    torch.testing.assert_close(clone.predict(held.obs, held.act)[0], mean)
+    draw = model.sample(held.obs, held.act, torch.Generator().manual_seed(1))
+    assert draw.shape == mean.shape and torch.isfinite(draw).all()

@@ -18,8 +18,13 @@ from mbrl_agents.agents.base import ModelBasedAlgorithm
 from mbrl_agents.agents.pets import EnsemblePolicy
 from mbrl_agents.control import ILQRConfig, ilqr
 from mbrl_agents.control.mpc import MPC, MPCConfig
+from mbrl_agents.models.data import Transitions
 from mbrl_agents.models.ensemble import EnsembleConfig
+from mbrl_agents.models.gp import GPConfig, GPDynamics
 from mbrl_agents.types import PlanResult
+
+#: The models iLQR can plan on: the probabilistic ensemble's mean, or a GP's posterior mean.
+MODELS = ("ensemble", "gp")
 
 
 class ILQRPolicy(EnsemblePolicy):
@@ -28,10 +33,15 @@ class ILQRPolicy(EnsemblePolicy):
     Args (beyond :class:`~mbrl_agents.agents.pets.EnsemblePolicy`'s):
         replan_every: re-plan every this many steps (tube feedback in between).
         ilqr_config: :class:`~mbrl_agents.control.ILQRConfig` overrides (``max_iterations`` ...).
+        model: ``"ensemble"`` (default) or ``"gp"`` (:class:`~mbrl_agents.models.gp.GPDynamics`).
+        gp: :class:`~mbrl_agents.models.gp.GPConfig` overrides for ``model="gp"``.
     """
 
     def __init__(self, *args: Any, replan_every: int = 1, ilqr_config: dict[str, Any] | None = None,
-                 **kwargs: Any) -> None:
+                 model: str = "ensemble", gp: dict[str, Any] | None = None, **kwargs: Any) -> None:
+        if model not in MODELS:
+            raise ValueError(f"unknown model {model!r}; valid: {', '.join(MODELS)}")
+        self.model_kind, self.gp_overrides = model, dict(gp or {})
         self.replan_every = int(replan_every)
         self.ilqr_overrides = dict(ilqr_config or {})
         super().__init__(*args, **kwargs)
@@ -49,13 +59,27 @@ class ILQRPolicy(EnsemblePolicy):
     def reset_planner(self) -> None:
         self._mpc = None
 
+    def _build_model(self) -> Any:
+        if self.model_kind == "gp":
+            valid = {f.name for f in fields(GPConfig)}
+            bad = sorted(set(self.gp_overrides) - valid)
+            if bad:
+                raise ValueError(f"unknown GP setting(s) {bad}; valid: {', '.join(sorted(valid))}")
+            return GPDynamics(self.obs_dim, self.act_dim, GPConfig(**self.gp_overrides))
+        return super()._build_model()
+
+    def _fit_model(self, data: Transitions) -> dict[str, float]:
+        if self.model_kind == "gp":
+            return self.model.fit(data)
+        return super()._fit_model(data)
+
     def _new_mpc(self) -> MPC:
         mid = (0.5 * (self.u_low + self.u_high)).to(self.device)
         return MPC(self._solve, self.act_dim, self.mpc_config, self.u_low.to(self.device),
                    self.u_high.to(self.device), initial_action=mid)
 
     def mean_step(self, x: Tensor, u: Tensor) -> Tensor:
-        """The ensemble's mean next observation (differentiable)."""
+        """The model's mean next observation (differentiable)."""
         return self.model.predict_mean(x, u)
 
     def _solve(self, x0: Tensor, U0: Tensor) -> PlanResult:
@@ -101,8 +125,10 @@ class ILQR(ModelBasedAlgorithm):
         horizon: planning horizon H (steps).
         replan_every: re-plan every this many steps; the plan's tube acts in between.
         max_iterations: iLQR iterations per re-plan (warm-started).
+        model: ``"ensemble"`` (the probabilistic ensemble's mean) or ``"gp"`` (a GP per state dim).
         ensemble: :class:`~mbrl_agents.models.ensemble.EnsembleConfig` or a dict of overrides of
             :data:`~mbrl_agents.agents.pets.DEFAULT_ENSEMBLE`.
+        gp: :class:`~mbrl_agents.models.gp.GPConfig` settings for ``model="gp"``.
         ilqr_config: further :class:`~mbrl_agents.control.ILQRConfig` settings.
         learning_starts: uniform-random steps before the first fit.
         refit_every: refit the model every this many env steps.
@@ -113,7 +139,8 @@ class ILQR(ModelBasedAlgorithm):
     policy_class_default = ILQRPolicy
 
     def __init__(self, env: Any, horizon: int = 30, replan_every: int = 1, max_iterations: int = 5,
-                 ensemble: EnsembleConfig | dict[str, Any] | None = None,
+                 model: str = "ensemble", ensemble: EnsembleConfig | dict[str, Any] | None = None,
+                 gp: dict[str, Any] | None = None,
                  ilqr_config: dict[str, Any] | None = None, learning_starts: int = 200,
                  refit_every: int = 50, reward: dict[str, Any] | None = None,
                  buffer_size: int = 1_000_000, tensorboard_log: str | None = None, verbose: int = 0,
@@ -121,7 +148,8 @@ class ILQR(ModelBasedAlgorithm):
                  _init_setup_model: bool = True) -> None:
         if isinstance(ensemble, EnsembleConfig):
             ensemble = {k: v for k, v in asdict(ensemble).items() if k != "device"}
-        policy_kwargs = {"horizon": int(horizon), "replan_every": int(replan_every),
+        policy_kwargs = {"horizon": int(horizon), "replan_every": int(replan_every), "model": model,
+                         "gp": dict(gp or {}),
                          "ilqr_config": {"max_iterations": int(max_iterations), **(ilqr_config or {})},
                          "ensemble": dict(ensemble or {}), "reward": dict(reward or {})}
         super().__init__(env, policy_kwargs=policy_kwargs, learning_starts=learning_starts,

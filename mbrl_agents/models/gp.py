@@ -37,7 +37,8 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from mbrl_agents.models.data import DataError
+from mbrl_agents.models.base import IOTransform
+from mbrl_agents.models.data import DataError, Transitions
 
 _LOG_2PI = math.log(2 * math.pi)
 
@@ -472,3 +473,75 @@ class GaussianProcess:
         self.log_signal_var = state["log_signal_var"]
         self.log_noise_var = state["log_noise_var"]
         self._cache = None
+
+
+class GPDynamics:
+    """A :class:`GaussianProcess` as a :class:`~mbrl_agents.models.base.ForwardModel` of ``x' | x, u``.
+
+    Inputs and delta targets go through :class:`~mbrl_agents.models.base.IOTransform` (angle
+    features, normalisation), so the GP sees ``z = normalise(features(x), u)`` and fits
+    ``normalise(x' - x)``, one SE-ARD GP per state dim; predictions are mapped back to states.
+
+    Args:
+        state_dim: n.
+        action_dim: m.
+        config: the GP's settings.
+        angle_dims: state dims that are angles (radians).
+    """
+
+    def __init__(self, state_dim: int, action_dim: int, config: GPConfig | None = None,
+                 angle_dims: tuple[int, ...] = ()) -> None:
+        self.n, self.m = int(state_dim), int(action_dim)
+        self.transform = IOTransform(self.n, self.m, angle_dims)
+        self.gp = GaussianProcess(config)
+
+    @property
+    def fitted(self) -> bool:
+        """Whether :meth:`fit` (or :meth:`load_state_dict`) has run."""
+        return self.gp.fitted
+
+    def fit(self, data: Transitions) -> dict[str, float]:
+        """Fits the normalisation, then the GP's hyper-parameters by marginal likelihood.
+
+        Returns:
+            The GP's metrics (``log_ml_before``, ``log_ml_after``, ``n_points``, ``sparse``) and
+            ``train_rmse_delta_frac`` (RMSE of the predicted delta over its std, all dims).
+        """
+        if data.state_dim != self.n or data.action_dim != self.m:
+            raise DataError(f"data have n = {data.state_dim}, m = {data.action_dim}; the model was built "
+                            f"for n = {self.n}, m = {self.m}")
+        d = data.to(torch.float64)
+        self.transform.fit(d)
+        Z = self.transform.inputs(d.obs, d.act)
+        Y = self.transform.targets(d.obs, d.next_obs)
+        metrics = {k: float(v) for k, v in self.gp.fit(Z, Y).items()}
+        with torch.no_grad():
+            mean, _ = self.gp.predict(Z)
+        metrics["train_rmse_delta_frac"] = float((mean - Y).pow(2).mean().sqrt())
+        return metrics
+
+    def predict(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """Next-state mean and variance ``(..., n)`` (noise included); differentiable, batched."""
+        if not self.fitted:
+            raise RuntimeError("GPDynamics is not fitted: call fit(data) first")
+        mean, var = self.gp.predict(self.transform.inputs(x, u))
+        return self.transform.next_state(x, mean, var)
+
+    def predict_mean(self, x: Tensor, u: Tensor) -> Tensor:
+        """The predictive mean only ``(..., n)``."""
+        return self.predict(x, u)[0]
+
+    def sample(self, x: Tensor, u: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """One draw ``(..., n)`` from the (independent per dim) predictive Gaussian."""
+        mean, var = self.predict(x, u)
+        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        return mean + var.sqrt() * eps
+
+    def state_dict(self) -> dict[str, Any]:
+        """Transform and GP state (tensors and plain data)."""
+        return {"transform": self.transform.state_dict(), "gp": self.gp.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restores :meth:`state_dict`."""
+        self.transform = IOTransform.from_state_dict(state["transform"])
+        self.gp.load_state_dict(state["gp"])
