@@ -4,20 +4,23 @@
 |---|---|---|
 | ``mbrl/PendulumSwingUp-v0`` | :mod:`envs.pendulum_swingup` | the lecture's pendulum swing-up |
 | ``mbrl/LinearQuadratic-v0`` | :mod:`envs.linear_quadratic` | x' = Ax + Bu + c, LQR-optimal |
+| ``mbrl/BallPaddle-v0`` | :mod:`envs.ball_paddle` | MuJoCo: a SCARA arm keeps a ball bouncing on a paddle |
 """
 
 from __future__ import annotations
 
 from gymnasium.envs.registration import register, registry
 
+from envs.ball_paddle import BallPaddleEnv
 from envs.linear_quadratic import LinearQuadraticEnv
 from envs.pendulum_swingup import PendulumSwingUpEnv
 
-__all__ = ["ENV_IDS", "LinearQuadraticEnv", "PendulumSwingUpEnv"]
+__all__ = ["ENV_IDS", "BallPaddleEnv", "LinearQuadraticEnv", "PendulumSwingUpEnv"]
 
 _SPECS = {
     "mbrl/PendulumSwingUp-v0": ("envs.pendulum_swingup:PendulumSwingUpEnv", 200),
     "mbrl/LinearQuadratic-v0": ("envs.linear_quadratic:LinearQuadraticEnv", 100),
+    "mbrl/BallPaddle-v0": ("envs.ball_paddle:BallPaddleEnv", 500),
 }
 #: The ids this package registers.
 ENV_IDS: tuple[str, ...] = tuple(_SPECS)

@@ -298,3 +298,17 @@ def test_ilqr_plans_on_a_gp_too(tmp_path: Path) -> None:
     np.testing.assert_array_equal(ILQR.load(tmp_path / "gp").predict(obs)[0], expected)
     with pytest.raises(ValueError, match="unknown model"):
         ILQR("Pendulum-v1", model="forest")
+
+
+def test_ball_paddle_exports_its_reward_and_termination_to_the_agents() -> None:
+    env = gym.make("mbrl/BallPaddle-v0")
+    agent = PETS(env, seed=0, **AGENTS["pets"][2])
+    pol = agent.policy
+    assert pol.known_reward is not None and pol.known_termination is not None and pol.has_termination
+    obs, _ = env.reset(seed=0)
+    a = env.action_space.sample()
+    _, r, _, _, info = env.step(a)
+    x, u = torch.as_tensor(obs)[None], torch.as_tensor(a, dtype=torch.float64)[None]
+    continuous = sum(v for k, v in info.items() if k in ("reward_height", "reward_distance", "reward_region",
+                                                        "reward_action"))
+    assert float(pol.reward(x, u)) == pytest.approx(continuous, abs=1e-9)

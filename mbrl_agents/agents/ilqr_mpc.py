@@ -8,14 +8,14 @@ Planning runs in float64 (the ensemble's networks stay float32; Jacobians come t
 
 from __future__ import annotations
 
-from dataclasses import asdict, fields
+from dataclasses import fields
 from typing import Any
 
 import torch
 from torch import Tensor
 
 from mbrl_agents.agents.base import ModelBasedAlgorithm
-from mbrl_agents.agents.pets import EnsemblePolicy
+from mbrl_agents.agents.pets import EnsemblePolicy, ensemble_overrides
 from mbrl_agents.control import ILQRConfig, ilqr
 from mbrl_agents.control.mpc import MPC, MPCConfig
 from mbrl_agents.models.data import Transitions
@@ -146,12 +146,10 @@ class ILQR(ModelBasedAlgorithm):
                  buffer_size: int = 1_000_000, tensorboard_log: str | None = None, verbose: int = 0,
                  device: torch.device | str = "auto", seed: int | None = None, policy: Any = None,
                  _init_setup_model: bool = True) -> None:
-        if isinstance(ensemble, EnsembleConfig):
-            ensemble = {k: v for k, v in asdict(ensemble).items() if k != "device"}
         policy_kwargs = {"horizon": int(horizon), "replan_every": int(replan_every), "model": model,
                          "gp": dict(gp or {}),
                          "ilqr_config": {"max_iterations": int(max_iterations), **(ilqr_config or {})},
-                         "ensemble": dict(ensemble or {}), "reward": dict(reward or {})}
+                         "ensemble": ensemble_overrides(ensemble), "reward": dict(reward or {})}
         super().__init__(env, policy_kwargs=policy_kwargs, learning_starts=learning_starts,
                          refit_every=refit_every, buffer_size=buffer_size, tensorboard_log=tensorboard_log,
                          verbose=verbose, device=device, seed=seed, policy=policy,

@@ -46,6 +46,13 @@ def ensemble_config(overrides: dict[str, Any] | None, seed: int, device: torch.d
     return EnsembleConfig(**values)
 
 
+def ensemble_overrides(ensemble: EnsembleConfig | dict[str, Any] | None) -> dict[str, Any]:
+    """An agent's ``ensemble`` argument as plain overrides (a config's fields, without its device)."""
+    if isinstance(ensemble, EnsembleConfig):
+        return {k: v for k, v in asdict(ensemble).items() if k != "device"}
+    return dict(ensemble or {})
+
+
 class EnsemblePolicy(PlannerPolicy):
     """A planner policy whose model is a :class:`GaussianEnsemble` (PETS and iLQR agents)."""
 
@@ -178,12 +185,10 @@ class PETS(ModelBasedAlgorithm):
                  buffer_size: int = 1_000_000, tensorboard_log: str | None = None, verbose: int = 0,
                  device: torch.device | str = "auto", seed: int | None = None, policy: Any = None,
                  _init_setup_model: bool = True) -> None:
-        if isinstance(ensemble, EnsembleConfig):
-            ensemble = {k: v for k, v in asdict(ensemble).items() if k != "device"}
         planner_config = {"population": int(population), "iterations": int(iterations),
                           **(planner_config or {})}
         policy_kwargs = {"horizon": int(horizon), "planner": planner, "planner_config": planner_config,
-                         "particles": int(particles), "ensemble": dict(ensemble or {}),
+                         "particles": int(particles), "ensemble": ensemble_overrides(ensemble),
                          "reward": dict(reward or {})}
         super().__init__(env, policy_kwargs=policy_kwargs, learning_starts=learning_starts,
                          refit_every=refit_every, buffer_size=buffer_size, tensorboard_log=tensorboard_log,
@@ -191,4 +196,5 @@ class PETS(ModelBasedAlgorithm):
                          _init_setup_model=_init_setup_model)
 
 
-__all__ = ["DEFAULT_ENSEMBLE", "PETS", "PETSPolicy", "EnsemblePolicy", "ensemble_config"]
+__all__ = ["DEFAULT_ENSEMBLE", "PETS", "EnsemblePolicy", "PETSPolicy", "ensemble_config",
+           "ensemble_overrides"]

@@ -22,10 +22,15 @@ RewardFn = Callable[[Tensor, Tensor], Tensor]
 def known_reward(env: gym.Env) -> RewardFn | None:
     """The env's exact reward as a batched torch function of *observation* and action, or None.
 
-    Uses the env's exported model (:func:`envs.gym_models.env_model`): the reward of the state
-    recovered from the observation. None for envs without one (then learn it).
+    The env's own ``reward_fn()`` where it has one (e.g. ``mbrl/BallPaddle-v0``), else its
+    exported model (:func:`envs.gym_models.env_model`): the reward of the state recovered from
+    the observation. None for envs without either (then learn it).
     """
     from envs.gym_models import env_model
+
+    own = getattr(env.unwrapped, "reward_fn", None)
+    if callable(own):
+        return own()  # type: ignore[no-any-return]
 
     try:
         model = env_model(env)
