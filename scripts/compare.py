@@ -40,6 +40,9 @@ from mbrl_agents.results import (  # noqa: E402
 THRESHOLDS = {"Pendulum-v1": -200.0}
 #: Other envs with oracle references are thresholded at this normalised score.
 SCORE_THRESHOLD = 0.9
+#: Envs without a score threshold: the LQ env's random returns are ~10^6 times the optimum, so
+#: score 0.9 means nothing there (LQR is checked against the true-model LQR in the tests).
+UNSCORED = frozenset({"mbrl/LinearQuadratic-v0"})
 NORMALISATION = ROOT / "results" / "oracle" / "normalisation.json"
 
 
@@ -49,7 +52,8 @@ def thresholds() -> dict[str, float]:
     out = dict(THRESHOLDS)
     if NORMALISATION.exists():
         for env, ref in json.loads(NORMALISATION.read_text()).items():
-            out.setdefault(env, ref["random"] + SCORE_THRESHOLD * (ref["oracle"] - ref["random"]))
+            if env not in UNSCORED:
+                out.setdefault(env, ref["random"] + SCORE_THRESHOLD * (ref["oracle"] - ref["random"]))
     return out
 
 
