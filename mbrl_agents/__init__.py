@@ -6,8 +6,8 @@ Importing the package registers the ``mbrl/`` Gymnasium envs (see :mod:`envs`).
 from __future__ import annotations
 
 import envs as _envs  # noqa: F401  - registers the mbrl/ env ids with Gymnasium
-from mbrl_agents.agents import ILQR, LQR, PETS  # noqa: E402
+from mbrl_agents.agents import ILQR, LQR, MBPO, PETS  # noqa: E402
 
 __version__ = "0.1.0"
 
-__all__ = ["ILQR", "LQR", "PETS", "__version__"]
+__all__ = ["ILQR", "LQR", "MBPO", "PETS", "__version__"]

@@ -24,6 +24,7 @@ from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckA
 from torch import nn
 
 from mbrl_agents.agents import ILQR, LQR, PETS, CEMOracle, ILQROracle, RandomAgent
+from mbrl_agents.agents.mbpo import MBPO
 
 #: Hyper-parameter keys that are not constructor arguments but are understood by the trainer.
 SPECIAL_KEYS: frozenset[str] = frozenset({"n_timesteps", "n_envs", "noise_type", "noise_std"})
@@ -232,3 +233,4 @@ register_algo("random", RandomAgent)
 register_algo("lqr", LQR, "lqr.yml")
 register_algo("ilqr", ILQR, "ilqr.yml")
 register_algo("pets", PETS, "pets.yml")
+register_algo("mbpo", MBPO, "mbpo.yml")

@@ -900,18 +900,22 @@ def _mlp_flops(widths: Sequence[int]) -> int:
 
 #: Decision configurations of the agents benchmark: ours, and mbrl-lib's shipped pendulum PETS
 #: planner sizes run on our code (population 350 x 20 particles, horizon 15, 5 CEM iterations,
-#: a 7 x 4 x 200 ensemble), and the cut one (280 x 5) the issue quotes.
+#: a 7 x 4 x 200 ensemble), and the cut one (280 x 5) the issue quotes. Our TS-infinity needs a
+#: particle count that is a multiple of the members, so those run with 21 and 7 particles: at
+#: least mbrl-lib's work.
 AGENT_DECISIONS: tuple[dict[str, Any], ...] = (
-    {"config": "ours (PETS default)", "agent": "pets", "planner": "icem", "population": 200, "iterations": 3,
-     "particles": 5, "horizon": 40, "members": 5, "hidden": (64, 64, 64)},
+    {"config": "ours (PETS, Pendulum-v1)", "agent": "pets", "planner": "icem", "population": 100,
+     "iterations": 3, "particles": 5, "horizon": 30, "members": 5, "hidden": (64, 64, 64)},
+    {"config": "ours (PETS, swing-up)", "agent": "pets", "planner": "icem", "population": 150,
+     "iterations": 3, "particles": 5, "horizon": 40, "members": 5, "hidden": (64, 64, 64)},
     {"config": "mbrl-lib sizes", "agent": "pets", "planner": "cem", "population": 350, "iterations": 5,
-     "particles": 20, "horizon": 15, "members": 7, "hidden": (200, 200, 200, 200), "mbrl_lib_s": (3.7, 4.2)},
+     "particles": 21, "horizon": 15, "members": 7, "hidden": (200, 200, 200, 200), "mbrl_lib_s": (3.7, 4.2)},
     {"config": "mbrl-lib cut", "agent": "pets", "planner": "cem", "population": 280, "iterations": 5,
-     "particles": 5, "horizon": 15, "members": 7, "hidden": (200, 200, 200, 200), "mbrl_lib_s": (0.42, 0.42)},
-    {"config": "ours (iLQR default)", "agent": "ilqr", "horizon": 40, "iterations": 2, "replan_every": 1,
-     "members": 5, "hidden": (64, 64, 64)},
-    {"config": "ours (iLQR, tube)", "agent": "ilqr", "horizon": 40, "iterations": 2, "replan_every": 4,
-     "members": 5, "hidden": (64, 64, 64)},
+     "particles": 7, "horizon": 15, "members": 7, "hidden": (200, 200, 200, 200), "mbrl_lib_s": (0.42, 0.42)},
+    {"config": "ours (iLQR, re-plan every step)", "agent": "ilqr", "horizon": 40, "iterations": 3,
+     "replan_every": 1, "members": 5, "hidden": (64, 64, 64)},
+    {"config": "ours (iLQR default: tube, re-plan every 2)", "agent": "ilqr", "horizon": 40, "iterations": 3,
+     "replan_every": 2, "members": 5, "hidden": (64, 64, 64)},
 )
 
 
@@ -982,7 +986,7 @@ def bench_agents(opts: Opts) -> list[Row]:
                        target_median_ms=TARGET_MS, meets_target=row["median_ms"] <= TARGET_MS)
         row["peak_gflops"] = peak
         rows.append(row)
-    ours = next(r for r in rows if r["config"] == "ours (PETS default)")
+    ours = next(r for r in rows if r["config"] == "ours (PETS, Pendulum-v1)")
     for r in rows:
         if "mbrl_lib_ms" in r:
             r["ours_default_speedup_vs_mbrl_lib"] = r["mbrl_lib_ms"] / ours["median_ms"]

@@ -1,0 +1,27 @@
+# MBPO: SAC (rl-zoo's Pendulum learning rate, 2 x 128 nets) trained with 20 updates per env step on
+# 5 % real and 95 % model transitions. Model: DEFAULT_ENSEMBLE of the PETS agent (5 x 3 x 128 SiLU),
+# refit every 250 steps. Branching: 100 rollouts per env step, their length growing linearly from
+# 1 to 10 model steps between env steps 400 and 2,000 (MBPO's rollout schedule; the pendulum
+# models are accurate enough for 10-step branches, which speed learning up against k = 1).
+# Measured with scripts/compare.py (results/mbpo/, 3 seeds, 4,000 steps); see its README.
+mbrl/PendulumSwingUp-v0: &pendulum
+  n_timesteps: 4000
+  policy: MlpPolicy
+  learning_rate: 1.0e-3
+  policy_kwargs:
+    net_arch: [128, 128]
+  learning_starts: 400
+  gradient_steps: 20
+  batch_size: 256
+  real_ratio: 0.05
+  rollouts_per_step: 100
+  rollout_length: [400, 2000, 1, 10]
+  model_train_freq: 250
+  model_retain_steps: 500
+  ensemble:
+    members: 5
+    hidden: [128, 128, 128]
+    epochs: 100
+Pendulum-v1: *pendulum
+default:
+  policy: MlpPolicy
