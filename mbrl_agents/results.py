@@ -17,6 +17,9 @@ import numpy as np
 
 #: Files that ``scripts/compare.py report`` writes next to the summaries (not summaries themselves).
 REPORT_FILES = frozenset({"normalisation.json"})
+#: Prefixes of other scripts' reference files kept next to the summaries
+#: (``scripts/oracle_same_starts.py``).
+REFERENCE_PREFIXES = ("oracle_same_starts_",)
 
 REQUIRED_KEYS = (
     "algo", "env", "seed", "total_timesteps", "wall_time_s", "eval", "final_return_mean",
@@ -32,7 +35,7 @@ def load_summaries(folder: str | Path) -> list[dict[str, Any]]:
     """
     out = []
     for path in sorted(Path(folder).glob("*.json")):
-        if path.name in REPORT_FILES:
+        if path.name in REPORT_FILES or path.name.startswith(REFERENCE_PREFIXES):
             continue
         data = json.loads(path.read_text())
         missing = [k for k in REQUIRED_KEYS if k not in data]

@@ -72,3 +72,13 @@ def test_score_references_and_normalised_score() -> None:
     assert normalised_score(-200.0, refs["E"]) == 1.0 and normalised_score(-1001.0, refs["E"]) == 0.0
     with pytest.raises(ValueError, match="does not beat random"):
         normalised_score(0.0, {"random": 0.0, "oracle": -1.0})
+
+
+def test_reference_files_next_to_summaries_are_skipped(tmp_path: Path) -> None:
+    from mbrl_agents.results import load_summaries
+
+    (tmp_path / "oracle_same_starts_Pendulum-v1.json").write_text(json.dumps({"env": "Pendulum-v1"}))
+    assert load_summaries(tmp_path) == []
+    (tmp_path / "other.json").write_text(json.dumps({"env": "Pendulum-v1"}))
+    with pytest.raises(ValueError, match="not a run summary"):
+        load_summaries(tmp_path)
