@@ -34,7 +34,6 @@ import math
 import pathlib
 import time
 import warnings
-from dataclasses import asdict
 from typing import Any, TypeVar
 
 import gymnasium as gym
@@ -56,7 +55,7 @@ from mbrl_agents.agents.base import (
     safe_load_objects,
     spaces_spec,
 )
-from mbrl_agents.agents.pets import ensemble_config
+from mbrl_agents.agents.pets import ensemble_config, ensemble_overrides
 from mbrl_agents.models.data import DataError, Transitions
 from mbrl_agents.models.ensemble import EnsembleConfig, GaussianEnsemble
 from mbrl_agents.models.reward import LearnedReward, RewardConfig
@@ -432,8 +431,7 @@ class MBPO(SAC):
                              f"{rollouts_per_step}, {model_train_freq}, {model_retain_steps}")
         if not 0.0 <= real_ratio <= 1.0:
             raise ValueError(f"real_ratio must be in [0, 1], got {real_ratio}")
-        if isinstance(ensemble, EnsembleConfig):
-            ensemble = {k: v for k, v in asdict(ensemble).items() if k != "device"}
+        ensemble = ensemble_overrides(ensemble)
         if isinstance(train_freq, (list, tuple)):
             train_freq = (int(train_freq[0]), str(train_freq[1]))
         if isinstance(learning_rate, str):  # YAML reads "1e-3" as a string
