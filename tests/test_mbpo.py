@@ -30,7 +30,7 @@ from mbrl_agents.models.ensemble import EnsembleConfig
 #: A tiny MBPO: enough for every part of the loop to run a few times.
 TINY: dict[str, Any] = {
     "learning_starts": 100, "gradient_steps": 1, "batch_size": 32, "rollouts_per_step": 20,
-    "model_train_freq": 100, "ensemble": {"members": 3, "hidden": (32, 32), "epochs": 5},
+    "model_train_freq": 100, "ensemble": {"members": 3, "hidden": (32, 32), "epochs": 5, "batch_size": 64},
     "policy_kwargs": {"net_arch": [32, 32]},
 }
 OBS = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.5], [0.6, 0.8, -2.0], [0.0, -1.0, 4.0]], dtype=np.float32)

@@ -72,7 +72,8 @@ def env_functions(env_id: str | None, env_kwargs: dict[str, Any] | None = None
         env_id: the Gymnasium id (None: nothing is known).
         env_kwargs: the constructor arguments the env was made with (e.g. ``obs="angle"``).
     """
-    if env_id is None:
+    # an id read from a saved file: only registered ids, never "module:Env" (that would import code)
+    if env_id is None or ":" in env_id or env_id not in gym.registry:
         return None, None
     try:
         env = gym.make(env_id, **(env_kwargs or {}))

@@ -1,8 +1,9 @@
 # MBPO: SAC (rl-zoo's Pendulum learning rate, 2 x 128 nets) trained with 20 updates per env step on
-# 5 % real and 95 % model transitions. Model: DEFAULT_ENSEMBLE of the PETS agent (5 x 3 x 128 SiLU),
-# refit every 250 steps. Branching: 100 rollouts per env step, their length growing linearly from
-# 1 to 10 model steps between env steps 400 and 2,000 (MBPO's rollout schedule; the pendulum
-# models are accurate enough for 10-step branches, which speed learning up against k = 1).
+# 5 % real and 95 % model transitions. Model: an ensemble of 5 x 3 x 128 SiLU nets, refit (from
+# scratch, early-stopped) every 250 steps. Branching: 100 rollouts per env step, their length
+# growing linearly from 1 to 10 model steps between env steps 400 and 2,000 (MBPO's rollout
+# schedule; the pendulum models are accurate enough for 10-step branches: in a tuning run they
+# learned the swing-up much faster than 400 one-step rollouts, -531 vs -726 at 4,000 steps).
 # Measured with scripts/compare.py (results/mbpo/, 3 seeds, 4,000 steps); see its README.
 mbrl/PendulumSwingUp-v0: &pendulum
   n_timesteps: 4000
@@ -18,10 +19,13 @@ mbrl/PendulumSwingUp-v0: &pendulum
   rollout_length: [400, 2000, 1, 10]
   model_train_freq: 250
   model_retain_steps: 500
-  ensemble:
+  ensemble:  # every setting that matters pinned here, not left to DEFAULT_ENSEMBLE (PETS' own)
     members: 5
     hidden: [128, 128, 128]
+    batch_size: 32
     epochs: 100
+    patience: 20
+    min_logvar_init: -15.0
 Pendulum-v1: *pendulum
 default:
   policy: MlpPolicy

@@ -318,7 +318,7 @@ class GaussianEnsemble:
         rmse = err.pow(2).mean(0).sqrt()
         state_std = data.next_obs.std(0).clamp_min(1e-12)
         delta_std = self.transform.delta(data.obs, data.next_obs).std(0).clamp_min(1e-12)
-        z_var = (err / var.sqrt()).var(0)
+        z_var = (err / var.sqrt()).var(0, correction=0)  # finite for a single held-out row
         for i in range(self.n):
             out[f"holdout_rmse_frac_{i}"] = float(rmse[i] / state_std[i])
             out[f"holdout_rmse_delta_frac_{i}"] = float(rmse[i] / delta_std[i])
