@@ -3,10 +3,10 @@
 Notation: ``X (..., T+1, n)`` or ``(..., T, n)`` states, ``U (..., T, m)`` actions; the functions
 evaluate every (batch, time) point at once, never with a Python loop over time. Three methods:
 
-- ``"autograd"`` (default): one batched forward pass over all points, then one reverse pass per
-  output dimension (n for the dynamics, n+m for the cost Hessian) of the *summed* outputs. As the
-  points are independent rows, the gradient of the sum with respect to row i is row i's own
-  derivative. Measured on this project's 2-core CPU it is 5-10x faster than ``torch.func``'s
+- ``"autograd"`` (default): the points are replicated once per output dimension (n for the
+  dynamics, n+m for the cost Hessian) and evaluated in one batched forward pass; one reverse pass
+  of the sum of "copy i's output i" then gives every row: as the points are independent rows,
+  the gradient of a sum with respect to row j is row j's own derivative. Measured on this project's 2-core CPU it is 5-10x faster than ``torch.func``'s
   ``vmap(jacfwd)`` for the small systems of model-based RL (``scripts/bench.py``), whose per-call
   overhead dominates there. It requires the callable to treat rows independently (true of
   dynamics and costs; not of, e.g., batch normalisation in training mode).
@@ -66,6 +66,16 @@ def _flat(X: Tensor, U: Tensor) -> tuple[Tensor, tuple[int, ...]]:
     return z, batch
 
 
+def _replicas(z: Tensor, copies: int) -> Tensor:
+    """``copies`` independent leaf copies ``(copies, N, d)`` of the points ``z (N, d)``.
+
+    Row-independent functions evaluated on the copies give every Jacobian (or Hessian) row in a
+    single reverse pass, copy ``i`` yielding row ``i``: one pass instead of one per row, which at
+    these sizes is almost all per-op overhead.
+    """
+    return z.detach().expand(copies, *z.shape).clone().requires_grad_(True)
+
+
 def _fd_step(dtype: torch.dtype) -> float:
     return 1e-6 if dtype == torch.float64 else 3e-3
 
@@ -94,10 +104,10 @@ def linearize(
 
     if method == "autograd":
         with torch.enable_grad():
-            zz = z.detach().requires_grad_(True)
-            out = f(zz)
-            rows = [torch.autograd.grad(out[:, i].sum(), zz, retain_graph=i < n - 1)[0] for i in range(n)]
-        J = torch.stack(rows, dim=-2)  # (N, n, n+m)
+            zz = _replicas(z, n)
+            out = f(zz)  # (n, N, n): copy i's output i, summed, has copy i's Jacobian row i as gradient
+            (rows,) = torch.autograd.grad(out.diagonal(dim1=0, dim2=-1).sum(), zz)
+        J = rows.transpose(0, 1)  # (N, n, n+m)
     elif method == "func":
         # cast back: under vmap(jacfwd), 0-dim tensor * Python float promotes to float64 in torch 2.13
         J = vmap(jacfwd(f))(z).to(z.dtype)
@@ -164,16 +174,16 @@ def _grad_hess(
     if method == "autograd":
         d = z.shape[-1]
         with torch.enable_grad():
-            zz = z.detach().requires_grad_(True)
-            (g,) = torch.autograd.grad(c(zz).sum(), zz, create_graph=True)
+            zz = _replicas(z, d)
+            (g,) = torch.autograd.grad(c(zz).sum(), zz, create_graph=True)  # (d, N, d), equal copies
             if not g.requires_grad:  # the cost is linear in z: zero Hessian
-                return g.detach(), z.new_zeros(*z.shape, d)
-            cols = [
-                torch.autograd.grad(g[:, i].sum(), zz, retain_graph=i < d - 1, allow_unused=True)[0]
-                for i in range(d)
-            ]
-        H = torch.stack([zz.new_zeros(z.shape) if col is None else col for col in cols], dim=-1)
-        return g.detach(), 0.5 * (H + H.transpose(-1, -2))
+                return g[0].detach(), z.new_zeros(*z.shape, d)
+            # copy i's gradient entry i, summed: its gradient w.r.t. copy i is Hessian row i
+            (rows,) = torch.autograd.grad(g.diagonal(dim1=0, dim2=-1).sum(), zz, allow_unused=True)
+        if rows is None:
+            return g[0].detach(), z.new_zeros(*z.shape, d)
+        H = rows.transpose(0, 1)
+        return g[0].detach(), 0.5 * (H + H.transpose(-1, -2))
     if method == "func":
 
         def grad_aux(zz: Tensor) -> tuple[Tensor, Tensor]:

@@ -37,6 +37,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -111,6 +112,66 @@ def _clip(U: Tensor, lo: Tensor | None, hi: Tensor | None) -> Tensor:
     return torch.clamp(U, min=lo, max=hi)
 
 
+def _positive_definite(H: np.ndarray) -> np.ndarray:
+    """Whether each matrix of ``H (..., m, m)`` is (numerically) positive definite: ``(...)`` bool."""
+    finite = np.isfinite(H).all(axis=(-1, -2))
+    H = np.where(finite[..., None, None], H, np.eye(H.shape[-1], dtype=H.dtype))
+    try:
+        np.linalg.cholesky(H)
+        return finite
+    except np.linalg.LinAlgError:
+        return finite & (np.linalg.eigvalsh(H)[..., 0] > 0)
+
+
+def _solve_pd(H: np.ndarray, ok: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``H^-1 rhs`` for ``H (..., m, m)``, ``rhs (..., m, k)``; identity where ``ok (...)`` is False."""
+    eye = np.eye(H.shape[-1], dtype=H.dtype)
+    return np.linalg.solve(np.where(ok[..., None, None], H, eye), rhs)
+
+
+def _box_qp(
+    H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray, iterations: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """NumPy core of :func:`box_qp` (same arguments and results, as arrays)."""
+    m = g.shape[-1]
+    if m == 1:
+        h = H[..., 0, 0]
+        ok = h > 0
+        x = np.clip(-g[..., 0] / np.where(ok, h, 1.0), lower[..., 0], upper[..., 0])[..., None]
+        return x, (x > lower) & (x < upper), ok
+    eye = np.eye(m, dtype=g.dtype)
+    # fast path, the common case in MPC: the unconstrained Newton step is inside the box
+    ok0 = _positive_definite(H)
+    x_free = -_solve_pd(H, ok0, g[..., None])[..., 0]
+    inside = ((x_free > lower) & (x_free < upper)).all(-1) & ok0
+    if bool(inside.all()):
+        return x_free, np.ones(g.shape, dtype=bool), ok0
+    x = np.clip(np.zeros_like(g), lower, upper)
+    steps = (0.5 ** np.arange(12, dtype=g.dtype)).reshape(-1, *([1] * x.ndim))
+    ok = np.ones(g.shape[:-1], dtype=bool)
+    free = np.ones(g.shape, dtype=bool)
+
+    def value(v: np.ndarray) -> np.ndarray:
+        return 0.5 * np.einsum("...i,...ij,...j->...", v, H, v) + (g * v).sum(-1)
+
+    for _ in range(iterations):
+        grad = g + (H @ x[..., None])[..., 0]
+        free = ~(((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0)))
+        Hf = np.where(free[..., :, None] & free[..., None, :], H, eye)
+        ok = _positive_definite(Hf)
+        gf = np.where(free, grad, 0.0)
+        if bool((np.abs(gf).max(-1) < 1e-12).all()):
+            break
+        d = -_solve_pd(Hf, ok, gf[..., None])[..., 0]
+        d = np.where(free & ok[..., None], d, 0.0)
+        cand = np.clip(x[None] + steps * d[None], lower, upper)
+        accept = value(cand) <= value(x) + 0.1 * (grad * (cand - x)).sum(-1)
+        first = np.argmax(accept, axis=0)  # the largest accepted step
+        chosen = np.take_along_axis(cand, first[None, ..., None], axis=0)[0]
+        x = np.where(accept.any(axis=0)[..., None], chosen, x)
+    return x, free, ok
+
+
 def box_qp(
     H: Tensor, g: Tensor, lower: Tensor, upper: Tensor, iterations: int = 20
 ) -> tuple[Tensor, Tensor, Tensor]:
@@ -127,51 +188,18 @@ def box_qp(
         ``(x (..., m), free (..., m) bool, ok (...) bool)``: the solution, which dimensions are
         not clamped at a bound, and whether the free block of H was positive definite.
     """
-    m = g.shape[-1]
-    eye = torch.eye(m, dtype=g.dtype, device=g.device)
-    if m == 1:
-        h = H[..., 0, 0]
-        ok = h > 0
-        safe = torch.where(ok, h, torch.ones_like(h))
-        x = torch.clamp(-g[..., 0] / safe, lower[..., 0], upper[..., 0])[..., None]
-        free = (x > lower) & (x < upper)
-        return x, free, ok
-    # fast path, the common case in MPC: the unconstrained Newton step is inside the box
-    L0, info0 = torch.linalg.cholesky_ex(H)
-    ok0 = info0 == 0
-    x_free = -torch.cholesky_solve(g[..., None], torch.where(ok0[..., None, None], L0, eye))[..., 0]
-    inside = ((x_free > lower) & (x_free < upper)).all(-1) & ok0
-    if bool(inside.all()):
-        return x_free, torch.ones_like(g, dtype=torch.bool), ok0
-    x = torch.clamp(torch.zeros_like(g), lower, upper)
-    steps = 0.5 ** torch.arange(12, dtype=g.dtype, device=g.device)
-    ok = torch.ones(g.shape[:-1], dtype=torch.bool, device=g.device)
-    free = torch.ones_like(g, dtype=torch.bool)
+    lower, upper = torch.broadcast_tensors(lower, upper, g)[:2]
+    x, free, ok = _box_qp(*(_np(t) for t in (H, g, lower, upper)), iterations)
+    return _tensor(x, g.device), _tensor(free, g.device), _tensor(ok, g.device)
 
-    def value(v: Tensor) -> Tensor:
-        return 0.5 * torch.einsum("...i,...ij,...j->...", v, H, v) + (g * v).sum(-1)
 
-    for _ in range(iterations):
-        grad = g + (H @ x[..., None])[..., 0]
-        clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
-        free = ~clamped
-        pair = free[..., :, None] & free[..., None, :]
-        Hf = torch.where(pair, H, eye.expand_as(H))
-        L, info = torch.linalg.cholesky_ex(Hf)
-        ok = info == 0
-        gf = torch.where(free, grad, torch.zeros_like(grad))
-        if bool((gf.abs().amax(-1) < 1e-12).all()):
-            break
-        d = -torch.cholesky_solve(gf[..., None], torch.where(ok[..., None, None], L, eye))[..., 0]
-        d = torch.where(free & ok[..., None], d, torch.zeros_like(d))
-        cand = torch.clamp(x[None] + steps.view(-1, *([1] * x.dim())) * d[None], lower, upper)
-        v0, vc = value(x), value(cand)
-        accept = vc <= v0 + 0.1 * ((grad * (cand - x)).sum(-1))
-        first = torch.argmax(accept.to(torch.int8), dim=0)  # largest accepted step
-        any_acc = accept.any(dim=0)
-        chosen = torch.gather(cand, 0, first[None, ..., None].expand(1, *x.shape))[0]
-        x = torch.where(any_acc[..., None], chosen, x)
-    return x, free, ok
+def _np(t: Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy()
+
+
+def _tensor(a: np.ndarray, device: torch.device) -> Tensor:
+    """A C-contiguous copy of ``a`` (any shape, 0-d included) as a tensor on ``device``."""
+    return torch.from_numpy(np.array(a, order="C", copy=True)).to(device)
 
 
 @dataclass
@@ -187,84 +215,84 @@ def _backward(
     dynamics: Dynamics, cost: StepCost, final_cost: FinalCost | None, X: Tensor, U: Tensor, mu: Tensor,
     lo: Tensor | None, hi: Tensor | None, config: ILQRConfig,
 ) -> _Backward:
-    # Written in the joint variable z = (x, u) so that one time step costs few tensor ops: the
-    # loop over t is inherently sequential, and at model-based-RL sizes op overhead dominates.
+    # The derivatives come in one batched torch call; the recursion over t is inherently
+    # sequential and, at model-based-RL sizes, pure per-op overhead, so it runs in NumPy (about
+    # 1 us per small op against torch's 5-10 us), in the joint variable z = (x, u) so that one
+    # step costs few ops. Results go back to the caller's device.
     n, m, T = X.shape[-1], U.shape[-1], U.shape[-2]
     lin = linearize(dynamics, X[..., :-1, :], U, config.derivatives)
     quad = quadratize(cost, X[..., :-1, :], U, config.derivatives)
-    batch = U.shape[:-2]
+    batch = tuple(U.shape[:-2])
     if final_cost is not None:
-        Vx, Vxx = quadratize_final(final_cost, X[..., -1, :], config.derivatives)
+        Vx_t, Vxx_t = quadratize_final(final_cost, X[..., -1, :], config.derivatives)
+        Vx, Vxx = _np(Vx_t), _np(Vxx_t)
     else:
-        Vx = X.new_zeros(*batch, n)
-        Vxx = X.new_zeros(*batch, n, n)
-    F = torch.cat((lin.A, lin.B), dim=-1)  # (..., T, n, n+m)
-    FT = F.transpose(-1, -2)
-    l_z = torch.cat((quad.l_x, quad.l_u), dim=-1)  # (..., T, n+m)
+        Vx = np.zeros((*batch, n), dtype=_np(X).dtype)
+        Vxx = np.zeros((*batch, n, n), dtype=Vx.dtype)
     top = torch.cat((quad.l_xx, quad.l_ux.transpose(-1, -2)), dim=-1)
-    l_zz = torch.cat((top, torch.cat((quad.l_ux, quad.l_uu), dim=-1)), dim=-2)  # (..., T, n+m, n+m)
-    eye_m = torch.eye(m, dtype=X.dtype, device=X.device)
-    eye_n = torch.eye(n, dtype=X.dtype, device=X.device).expand(*batch, n, n)
-    reg = mu[..., None, None] * eye_m
-    inf = torch.tensor(math.inf, dtype=X.dtype, device=X.device)
+    l_zz_t = torch.cat((top, torch.cat((quad.l_ux, quad.l_uu), dim=-1)), dim=-2)  # (..., T, n+m, n+m)
+    # time first, so that each step reads a contiguous block
+    F = np.ascontiguousarray(np.moveaxis(_np(torch.cat((lin.A, lin.B), dim=-1)), -3, 0))  # (T, ..., n, n+m)
+    FT = np.ascontiguousarray(np.swapaxes(F, -1, -2))
+    l_z = np.ascontiguousarray(np.moveaxis(_np(torch.cat((quad.l_x, quad.l_u), dim=-1)), -2, 0))
+    l_zz = np.ascontiguousarray(np.moveaxis(_np(l_zz_t), -3, 0))
+    dtype = F.dtype
+    eye_m = np.eye(m, dtype=dtype)
+    eye_n = np.broadcast_to(np.eye(n, dtype=dtype), (*batch, n, n))
+    reg = _np(mu)[..., None, None] * eye_m
     bounded = lo is not None or hi is not None
     if bounded:
-        lower = (lo - U) if lo is not None else -inf.expand_as(U)
-        upper = (hi - U) if hi is not None else inf.expand_as(U)
-    Ks: list[Tensor] = []
-    ks: list[Tensor] = []
-    oks: list[Tensor] = []
-    dV1s: list[Tensor] = []
-    dV2s: list[Tensor] = []
+        Un = np.moveaxis(_np(U), -2, 0)  # (T, ..., m)
+        lower = Un * 0 - np.inf if lo is None else _np(lo) - Un
+        upper = Un * 0 + np.inf if hi is None else _np(hi) - Un
+    K = np.empty((T, *batch, m, n), dtype=dtype)
+    k = np.empty((T, *batch, m), dtype=dtype)
+    ok = np.ones(batch, dtype=bool)
+    dV1 = np.zeros(batch, dtype=dtype)
+    dV2 = np.zeros(batch, dtype=dtype)
     for t in range(T - 1, -1, -1):
-        FTt = FT[..., t, :, :]
-        Qz = l_z[..., t, :] + (FTt @ Vx[..., None])[..., 0]
-        Qzz = l_zz[..., t, :, :] + FTt @ (Vxx @ F[..., t, :, :])
-        Qu, Quu, Qux = Qz[..., n:], Qzz[..., n:, n:], Qzz[..., n:, :n]
-        Quu_r = Quu + reg
+        Qz = l_z[t] + (FT[t] @ Vx[..., None])[..., 0]
+        Qzz = l_zz[t] + FT[t] @ (Vxx @ F[t])
+        Qu, Qux = Qz[..., n:], Qzz[..., n:, :n]
+        Quu_r = Qzz[..., n:, n:] + reg
         if m == 1:
             h = Quu_r[..., 0, 0]
             ok_t = h > 0
-            inv = torch.where(ok_t, 1.0 / h, torch.zeros_like(h))[..., None]
+            inv = np.divide(1.0, h, out=np.zeros_like(h), where=ok_t)[..., None]
             kt = -Qu * inv
             Kt = -Qux * inv[..., None]
             if bounded:
-                kc = torch.clamp(kt, lower[..., t, :], upper[..., t, :])
-                Kt = torch.where((kc == kt)[..., None], Kt, torch.zeros_like(Kt))
+                kc = np.clip(kt, lower[t], upper[t])
+                Kt = np.where((kc == kt)[..., None], Kt, 0.0)
                 kt = kc
         elif not bounded:
-            L, info = torch.linalg.cholesky_ex(Quu_r)
-            ok_t = info == 0
-            L = torch.where(ok_t[..., None, None], L, eye_m)
-            sol = -torch.cholesky_solve(torch.cat((Qu[..., None], Qux), dim=-1), L)
+            ok_t = _positive_definite(Quu_r)
+            sol = -_solve_pd(Quu_r, ok_t, np.concatenate((Qu[..., None], Qux), axis=-1))
             kt, Kt = sol[..., 0], sol[..., 1:]
         else:
-            kt, free, ok_t = box_qp(Quu_r, Qu, lower[..., t, :], upper[..., t, :], config.box_qp_iterations)
-            pair = free[..., :, None] & free[..., None, :]
-            L, info = torch.linalg.cholesky_ex(torch.where(pair, Quu_r, eye_m.expand_as(Quu_r)))
-            ok_t = ok_t & (info == 0)
-            L = torch.where(ok_t[..., None, None], L, eye_m)
-            Kt = -torch.cholesky_solve(torch.where(free[..., None], Qux, torch.zeros_like(Qux)), L)
-            Kt = torch.where(free[..., None], Kt, torch.zeros_like(Kt))
+            kt, free, ok_t = _box_qp(Quu_r, Qu, lower[t], upper[t], config.box_qp_iterations)
+            Hf = np.where(free[..., :, None] & free[..., None, :], Quu_r, eye_m)
+            ok_t = ok_t & _positive_definite(Hf)
+            Kt = -_solve_pd(Hf, ok_t, np.where(free[..., None], Qux, 0.0))
+            Kt = np.where(free[..., None], Kt, 0.0)
         # V(dx) = Q(dx, k + K dx): with M = [I; K], V_xx = M^T Q_zz M, V_x = M^T (Q_z + Q_zu k)
-        M = torch.cat((eye_n, Kt), dim=-2)  # (..., n+m, n)
-        MT = M.transpose(-1, -2)
+        M = np.concatenate((eye_n, Kt), axis=-2)  # (..., n+m, n)
+        MT = np.swapaxes(M, -1, -2)
         Qzu_k = (Qzz[..., :, n:] @ kt[..., None])[..., 0]
         Vx = (MT @ (Qz + Qzu_k)[..., None])[..., 0]
         Vxx = MT @ Qzz @ M
-        Vxx = 0.5 * (Vxx + Vxx.transpose(-1, -2))
-        dV1s.append((kt * Qu).sum(-1))
-        dV2s.append(0.5 * (kt * Qzu_k[..., n:]).sum(-1))
-        Ks.append(Kt)
-        ks.append(kt)
-        oks.append(ok_t)
-    return _Backward(
-        K=torch.stack(Ks[::-1], dim=-3),
-        k=torch.stack(ks[::-1], dim=-2),
-        dV1=torch.stack(dV1s).sum(0),
-        dV2=torch.stack(dV2s).sum(0),
-        ok=torch.stack(oks).all(0),
-    )
+        Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, -1, -2))
+        dV1 += (kt * Qu).sum(-1)
+        dV2 += 0.5 * (kt * Qzu_k[..., n:]).sum(-1)
+        K[t], k[t] = Kt, kt
+        ok &= ok_t
+
+    def back(a: np.ndarray, time_axis: int | None = None) -> Tensor:
+        if time_axis is not None:
+            a = np.moveaxis(a, 0, time_axis)
+        return _tensor(a, X.device)
+
+    return _Backward(K=back(K, -3), k=back(k, -2), dV1=back(dV1), dV2=back(dV2), ok=back(ok))
 
 
 def _forward(
@@ -272,13 +300,13 @@ def _forward(
     K: Tensor, k: Tensor, alphas: Tensor, lo: Tensor | None, hi: Tensor | None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Rolls out ``u = U + a k + K (x - X)`` for every step size at once: (a, ..., T+1, n) etc."""
-    a = alphas.view(-1, *([1] * (U.dim() - 1)))  # (A, 1..., 1)
+    a = alphas.view(-1, *([1] * U.dim()))  # (A, 1..., 1, 1)
     x = x0.expand(alphas.shape[0], *X.shape[:-2], X.shape[-1])
+    # per-step views made once: indexing in the loop would cost a tensor op per operand and step
+    feedforward = (U + a * k).unbind(-2)  # T x (A, ..., m)
     xs, us = [x], []
-    for t in range(U.shape[-2]):
-        dx = x - X[..., t, :]
-        u = U[..., t, :] + a * k[..., t, :] + (K[..., t, :, :] @ dx[..., None])[..., 0]
-        u = _clip(u, lo, hi)
+    for Xt, Kt, ut in zip(X.unbind(-2), K.unbind(-3), feedforward, strict=False):
+        u = _clip(ut + (Kt @ (x - Xt)[..., None])[..., 0], lo, hi)
         x = dynamics(x, u)
         xs.append(x)
         us.append(u)

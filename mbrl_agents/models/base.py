@@ -82,7 +82,12 @@ class IOTransform:
 
     def features(self, x: Tensor, u: Tensor) -> Tensor:
         """Unnormalised inputs ``(..., input_dim)``."""
-        parts = [x[..., list(self.plain_dims)]] if self.plain_dims else []
+        if not self.angle_dims:  # every dim plain: no gather
+            parts = [x]
+        elif self.plain_dims:
+            parts = [x[..., list(self.plain_dims)]]
+        else:
+            parts = []
         if self.angle_dims:
             a = x[..., list(self.angle_dims)]
             parts += [torch.sin(a), torch.cos(a)]

@@ -384,27 +384,50 @@ class GaussianEnsemble:
     def predict_mean(self, x: Tensor, u: Tensor) -> Tensor:
         """The elite mixture's mean ``(..., n)`` only: :meth:`predict`'s mean at a fraction of the cost.
 
-        Skips the variance heads (only the mean half of the last layer is evaluated) and the
-        variance bookkeeping: the hot path of planners on the mean model (iLQR). Differentiable.
+        The hot path of planners on the mean model (iLQR). It runs a copy of the elites' weights
+        in ``x``'s dtype and device with the input normalisation folded into the first layer and
+        the output de-normalisation and the mean over members into the last (only the mean half of
+        it): no variance heads, no dtype round trips. The copy is rebuilt whenever the weights,
+        the elites or the normalisation change. Differentiable w.r.t. ``x`` and ``u`` (not w.r.t.
+        the network's weights: train through :meth:`fit`).
         """
         self._check_fitted()
-        z, batch = self._inputs(x, u)
-        net, n = self.net, self.n
-        el = self.elites
-        every = len(el) == self.members
-        h = z.expand(len(el), *z.shape)
-        last = len(net.weights) - 1
-        for i, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
-            if not every:
-                w, b = w[el], b[el]
-            if i == last:
-                w, b = w[..., :n], b[..., :n]
-            h = torch.baddbmm(b, h, w)
-            if i < last:
-                h = net.act(h)
-        mu = h.mean(0).reshape(*batch, n).to(x.device, x.dtype)
+        weights, biases, offset = self._mean_weights(x)
+        z = self.transform.features(x, u)
+        batch = z.shape[:-1]
+        h = z.reshape(1, -1, z.shape[-1]).expand(weights[0].shape[0], -1, -1)
+        for w, b in zip(weights[:-1], biases, strict=True):
+            h = self.net.act(torch.bmm(h, w) + b)  # faster than baddbmm at planning sizes
+        return x + (torch.bmm(h, weights[-1]).sum(0) + offset).reshape(*batch, self.n)
+
+    def _mean_weights(self, like: Tensor) -> tuple[list[Tensor], list[Tensor], Tensor]:
+        """The folded elite weights of :meth:`predict_mean` in ``like``'s dtype and device (cached)."""
         t = self.transform
-        return x + mu * t.out_std.to(mu) + t.out_mean.to(mu)
+        params = getattr(self, "_mean_params", None)
+        if params is None or params[0] is not self.net:  # the parameter list, read once per network
+            params = (self.net, list(self.net.parameters()))
+            self._mean_params = params
+        # in-place updates (optimiser steps, load_state_dict) bump _version; new tensors change id
+        key = (like.dtype, like.device, [p._version for p in params[1]],
+               [(id(v), v._version) for v in (self.elites, t.in_mean, t.in_std, t.out_mean, t.out_std)])
+        cached = getattr(self, "_mean_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        with torch.no_grad():
+            el = self.elites.to(self.device)
+            ws = [w[el].to(like.device, like.dtype) for w in self.net.weights]
+            bs = [b[el].to(like.device, like.dtype) for b in self.net.biases]
+            mean_in, std_in = t.in_mean.to(ws[0]), t.in_std.to(ws[0])
+            # first layer on raw features: ((z - m) / s) W + b = z (W / s) + (b - (m / s) W)
+            bs[0] = bs[0] - ((mean_in / std_in) @ ws[0])[:, None, :]
+            ws[0] = ws[0] / std_in[:, None]
+            # last layer, mean half: mean_e (h W_e + b_e) std + out_mean
+            scale = t.out_std.to(ws[0]) / len(el)
+            ws[-1] = ws[-1][..., : self.n] * scale
+            offset = (bs[-1][..., : self.n] * scale).sum(0)[0] + t.out_mean.to(ws[0])
+            folded = (ws, bs[:-1], offset)
+        self._mean_cache = (key, folded)
+        return folded
 
     def _predict_rows(self, x: Tensor, u: Tensor, member: Tensor) -> tuple[Tensor, Tensor]:
         """Each row through its own member only: ``member (...)`` indices, batch shape of ``x``/``u``.
