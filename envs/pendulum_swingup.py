@@ -100,29 +100,41 @@ def dynamics(state: Array, action: Array, params: PendulumParams = PendulumParam
     Returns:
         ``(..., 2)`` next states (``phi`` not wrapped).
     """
-    acc = angular_acceleration(state, action, params)
-    # [phi + dt phi_dot, phi_dot] + phi_ddot [dt^2 / 2, dt]: one matmul and one multiply-add,
-    # since planners call this T times per rollout and per-op overhead dominates at this size
-    M, v = _taylor_matrices(state, params.dt)
     if isinstance(state, torch.Tensor):
-        return torch.addcmul(state @ M, acc[..., None], v)
-    return state @ M + acc[..., None] * v
+        # the same step regrouped as state @ M' + sin(phi) a + clip(u) b, the friction folded into
+        # M': planners call this T times per rollout and, at this size, every tensor op is overhead
+        M, a, b = _torch_step_constants(state, params)
+        u = torch.clamp(action, -params.max_torque, params.max_torque)
+        return torch.addcmul(torch.addcmul(state @ M, torch.sin(state[..., :1]), a), u, b)
+    acc = angular_acceleration(state, action, params)
+    dt = params.dt
+    return state @ np.array([[1.0, 0.0], [dt, 1.0]]) + acc[..., None] * np.array([0.5 * dt * dt, dt])
 
 
-_TAYLOR_CACHE: dict[tuple[object, ...], tuple[Any, Any]] = {}
+_STEP_CACHE: dict[tuple[object, ...], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
 
 
-def _taylor_matrices(like: Array, dt: float) -> tuple[Any, Any]:
-    """``M (2, 2)`` and ``v (2,)`` of the Taylor step, as numpy or cached torch constants."""
-    M = np.array([[1.0, 0.0], [dt, 1.0]])
-    v = np.array([0.5 * dt * dt, dt])
-    if not isinstance(like, torch.Tensor):
-        return M, v
-    key = (like.dtype, like.device, dt)
-    if key not in _TAYLOR_CACHE:
-        _TAYLOR_CACHE[key] = (torch.tensor(M, dtype=like.dtype, device=like.device),
-                              torch.tensor(v, dtype=like.dtype, device=like.device))
-    return _TAYLOR_CACHE[key]
+def _torch_step_constants(
+    like: torch.Tensor, params: PendulumParams
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``M' (2, 2)``, ``a (2,)`` and ``b (2,)`` of :func:`dynamics`' torch path (cached per dtype/device).
+
+    With ``v = [dt^2 / 2, dt]`` and ``phi_ddot = (-mu phi_dot + m g l sin(phi) + u) / (m l^2)``,
+    the Taylor step ``[phi + dt phi_dot, phi_dot] + phi_ddot v`` equals
+    ``state @ M' + sin(phi) a + u b`` for ``M' = [[1, 0], [dt, 1]] - mu / (m l^2) e_2 v^T``,
+    ``a = g / l v`` and ``b = v / (m l^2)``.
+    """
+    key = (like.dtype, like.device, params)
+    if key not in _STEP_CACHE:
+        dt, inertia = params.dt, params.m * params.l * params.l
+        v = np.array([0.5 * dt * dt, dt])
+        M = np.array([[1.0, 0.0], [dt, 1.0]])
+        M[1] -= params.mu / inertia * v
+        mgl = params.m * params.g * params.l
+        _STEP_CACHE[key] = tuple(  # type: ignore[assignment]
+            torch.tensor(c, dtype=like.dtype, device=like.device) for c in (M, mgl / inertia * v, v / inertia)
+        )
+    return _STEP_CACHE[key]
 
 
 def reward_terms(state: Array, action: Array, params: PendulumParams = PendulumParams()) -> dict[str, Array]:

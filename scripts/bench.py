@@ -698,13 +698,15 @@ def bench_models_ensemble(opts: Opts) -> list[Row]:
 
     Fit: E=5 members of 4 x 200 SiLU on 10,000 pendulum transitions, 50 epochs (patience 10**6,
     so every epoch runs), in one batched ``fit``, vs the same 5 networks (seeds 0..4) fitted one
-    after another as single-member ensembles; target speedup >= 3. Predict: member-predictions
-    per second of ``predict_members`` on a ``(500, 20)`` batch (E x 10,000 per call). Accuracy
-    (the tests' small config: E=3, 64 x 64, 2,000 transitions, 60 epochs): held-out one-step RMSE
-    over each dim's std and z-score variance (from the fit metrics), and the 30-step open-loop
-    error of the mean prediction from 50 fresh random start states under random torques, against
-    the true dynamics (angle differences wrapped): per start, the RMSE over the 30 steps; then
-    the mean over starts.
+    after another as single-member ensembles; target speedup >= 3. Both at batch size 256 (our
+    default) and 32 (PETS'); each row states the matmul GFLOP/s reached and the ceiling: the
+    speed-up a batched fit running at the measured single-core matmul peak would have. Predict:
+    member-predictions per second of ``predict_members`` on a ``(500, 20)`` batch (E x 10,000
+    per call). Accuracy (the tests' small config: E=3, 64 x 64, 2,000 transitions, 60 epochs):
+    held-out one-step RMSE over each dim's std and z-score variance (from the fit metrics), and
+    the 30-step open-loop error of the mean prediction from 50 fresh random start states under
+    random torques, against the true dynamics (angle differences wrapped): per start, the RMSE
+    over the 30 steps; then the mean over starts.
     """
     import torch
 
@@ -715,21 +717,35 @@ def bench_models_ensemble(opts: Opts) -> list[Row]:
     E, hidden = 5, opts.size((200, 200, 200, 200), (32, 32))
     N, epochs = opts.size(10_000, 1_000), opts.size(50, 2)
     data = _pendulum_transitions(N, seed=0)
-    cfg = EnsembleConfig(members=E, hidden=hidden, epochs=epochs, patience=10**6, angle_dims=(0,),
-                         device="cpu")
-    for warm in (cfg, dataclasses.replace(cfg, members=1)):  # untimed: first-call (allocator, kernel) costs
-        GaussianEnsemble(2, 1, dataclasses.replace(warm, epochs=1)).fit(data)
-    model = GaussianEnsemble(2, 1, cfg)
-    metrics, fit_s = _timed(model.fit, data)
-    seq_s = 0.0
-    for seed in range(E):
-        single = GaussianEnsemble(2, 1, dataclasses.replace(cfg, members=1, seed=seed))
-        _, t = _timed(single.fit, data)
-        seq_s += t
-    speedup = seq_s / fit_s
-    rows.append({"part": "fit", "members": E, "hidden": "x".join(map(str, hidden)), "transitions": N,
-                 "epochs": int(metrics["epochs"]), "fit_s": fit_s, "sequential_s": seq_s,
-                 "speedup": speedup, "target_speedup": 3.0, "meets_target": speedup >= 3.0})
+    peak = _peak_gflops(opts.quick)
+    model: Any = None
+    for batch_size in (256, 32):  # our default; PETS' (and the agents') batch size
+        cfg = EnsembleConfig(members=E, hidden=hidden, epochs=epochs, patience=10**6, angle_dims=(0,),
+                             device="cpu", batch_size=batch_size)
+        for warm in (cfg, dataclasses.replace(cfg, members=1)):  # untimed: first-call costs
+            GaussianEnsemble(2, 1, dataclasses.replace(warm, epochs=1)).fit(data)
+        fitted = GaussianEnsemble(2, 1, cfg)
+        metrics, fit_s = _timed(fitted.fit, data)
+        model = model or fitted
+        seq_s = 0.0
+        for seed in range(E):
+            single = GaussianEnsemble(2, 1, dataclasses.replace(cfg, members=1, seed=seed))
+            _, t = _timed(single.fit, data)
+            seq_s += t
+        # matmul work: forward + backward (~3 forwards) per training row and member, one forward
+        # per held-out row and member after every epoch
+        widths = [fitted.transform.input_dim, *hidden, 4]
+        rows_per_epoch = 3 * metrics["n_train"] + metrics["n_holdout"]
+        flops = metrics["epochs"] * E * rows_per_epoch * _mlp_flops(widths)
+        speedup = seq_s / fit_s
+        rows.append({"part": "fit", "members": E, "hidden": "x".join(map(str, hidden)), "transitions": N,
+                     "batch_size": batch_size, "epochs": int(metrics["epochs"]), "fit_s": fit_s,
+                     "sequential_s": seq_s, "speedup": speedup, "flops": flops,
+                     "gflops_per_s": flops / fit_s / 1e9, "sequential_gflops_per_s": flops / seq_s / 1e9,
+                     "peak_gflops": peak,
+                     # the speed-up if the batched fit ran at the measured matmul peak
+                     "ceiling_speedup": seq_s / (flops / (peak * 1e9)),
+                     "target_speedup": 3.0, "meets_target": speedup >= 3.0})
 
     g = torch.Generator().manual_seed(1)
     xb = torch.stack((torch.rand(500, 20, generator=g, dtype=torch.float64) * 2 * math.pi - math.pi,
@@ -1025,8 +1041,9 @@ REPORT_FIELDS: dict[str, tuple[str, ...]] = {
     "ilqr_scaling": ("sweep", "T", "n", "m", "ms_per_iteration", "slope_ms_per_step", "exponent", "r2"),
     "peers": ("peer", "planner", "K", "lambda", "T", "median_ms", "return", "time_s", "cost",
               "time_vs_ours", "status"),
-    "models_ensemble": ("part", "config", "members", "hidden", "transitions", "epochs", "fit_s",
-                        "sequential_s", "speedup", "meets_target", "member_predictions_per_s",
+    "models_ensemble": ("part", "config", "members", "hidden", "transitions", "batch_size", "epochs",
+                        "fit_s", "sequential_s", "speedup", "gflops_per_s", "ceiling_speedup", "meets_target",
+                        "member_predictions_per_s",
                         "holdout_rmse_frac_angle", "holdout_rmse_frac_velocity", "holdout_z_var_angle",
                         "holdout_z_var_velocity", "rollout_rmse_angle", "rollout_rmse_velocity"),
     "models_gp": ("part", "kind", "N", "M", "iterations", "fit_s", "ms", "seconds", "ms_per_iteration",

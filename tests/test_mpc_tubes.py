@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 import torch
@@ -49,22 +51,29 @@ def test_shift() -> None:
 
 
 BOX = {"u_min": -3.0, "u_max": 3.0}
-#: name -> (planner, horizon): small budgets that still swing up (the benchmarks use larger ones)
-PLANNERS = {
-    "ilqr": (lambda x0, U0: ilqr(dynamics, _cost, x0, U0, ILQRConfig(max_iterations=1, **BOX)), 30),
-    "cem": (lambda x0, U0: cem(dynamics, _cost, x0, U0,
-                               CEMConfig(population=200, num_elites=20, iterations=3, init_std=2.0,
-                                         **BOX)), 40),
-    "icem": (lambda x0, U0: icem(dynamics, _cost, x0, U0,
-                                 ICEMConfig(population=150, iterations=3, init_std=2.0, **BOX)), 40),
-    "mppi": (lambda x0, U0: mppi(dynamics, _cost, x0, U0,
-                                 MPPIConfig(population=500, noise_sigma=2.0, **BOX)), 30),
+#: name -> (planner factory, horizon): small budgets that still swing up (the benchmarks use larger
+#: ones). A sampling planner draws from one generator for the whole episode, as the agents do: a
+#: generator re-seeded at every decision repeats the same noise at every step, whose bias made the
+#: held angle of iCEM range over 0.04-0.22 rad across seeds (0.04-0.08 with one generator).
+PLANNERS: dict[str, tuple[Callable[[torch.Generator], Callable[..., Any]], int]] = {
+    "ilqr": (lambda gen: lambda x0, U0: ilqr(dynamics, _cost, x0, U0, ILQRConfig(max_iterations=1, **BOX)),
+             30),
+    "cem": (lambda gen: lambda x0, U0: cem(dynamics, _cost, x0, U0,
+                                           CEMConfig(population=200, num_elites=20, iterations=3,
+                                                     init_std=2.0, **BOX), generator=gen), 40),
+    "icem": (lambda gen: lambda x0, U0: icem(dynamics, _cost, x0, U0,
+                                             ICEMConfig(population=150, iterations=3, init_std=2.0, **BOX),
+                                             generator=gen), 40),
+    "mppi": (lambda gen: lambda x0, U0: mppi(dynamics, _cost, x0, U0,
+                                             MPPIConfig(population=500, noise_sigma=2.0, **BOX),
+                                             generator=gen), 30),
 }
 
 
 @pytest.mark.parametrize("name", sorted(PLANNERS))
 def test_mpc_swings_up_and_holds(name: str) -> None:
-    planner, horizon = PLANNERS[name]
+    make, horizon = PLANNERS[name]
+    planner = make(torch.Generator().manual_seed(0))
     mpc = MPC(planner, 1, MPCConfig(horizon=horizon), u_min=-3.0, u_max=3.0, state_diff=_diff)
     ret, X = _closed_loop(mpc, _hanging())
     last = X[-50:]
@@ -113,7 +122,8 @@ def test_tube_library_is_a_global_policy_without_replanning() -> None:
     phis = torch.linspace(-math.pi, math.pi, 5, dtype=F64)[:-1]
     starts = torch.stack(torch.meshgrid(phis, torch.tensor([-2.0, 0.0, 2.0], dtype=F64), indexing="ij"), -1)
     starts = starts.reshape(-1, 2)  # 12 start states
-    mpc = MPC(PLANNERS["ilqr"][0], 1, MPCConfig(horizon=30), u_min=-3.0, u_max=3.0, state_diff=_diff)
+    mpc = MPC(PLANNERS["ilqr"][0](torch.Generator()), 1, MPCConfig(horizon=30), u_min=-3.0, u_max=3.0,
+              state_diff=_diff)
     weights = torch.tensor([1.0, 0.1], dtype=F64)
     library = TubeLibrary.from_mpc(mpc, dynamics, starts, steps=100, weights=weights)
     assert library.X.shape == (12, 101, 2) and library.K.shape == (12, 100, 1, 2)
@@ -133,7 +143,7 @@ def test_bad_input() -> None:
         MPCConfig(horizon=5, replan_every=6)
     with pytest.raises(ValueError, match="horizon"):
         MPCConfig(horizon=0)
-    mpc = MPC(PLANNERS["ilqr"][0], 1)
+    mpc = MPC(PLANNERS["ilqr"][0](torch.Generator()), 1)
     with pytest.raises(ValueError, match="non-finite"):
         mpc.act(torch.tensor([math.nan, 0.0], dtype=F64))
     with pytest.raises(ValueError, match="tube shapes"):

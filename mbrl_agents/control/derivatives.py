@@ -6,10 +6,11 @@ evaluate every (batch, time) point at once, never with a Python loop over time. 
 - ``"autograd"`` (default): the points are replicated once per output dimension (n for the
   dynamics, n+m for the cost Hessian) and evaluated in one batched forward pass; one reverse pass
   of the sum of "copy i's output i" then gives every row: as the points are independent rows,
-  the gradient of a sum with respect to row j is row j's own derivative. Measured on this project's 2-core CPU it is 5-10x faster than ``torch.func``'s
-  ``vmap(jacfwd)`` for the small systems of model-based RL (``scripts/bench.py``), whose per-call
-  overhead dominates there. It requires the callable to treat rows independently (true of
-  dynamics and costs; not of, e.g., batch normalisation in training mode).
+  the gradient of a sum with respect to row j is row j's own derivative. Measured on this
+  project's 2-core CPU it is 5-10x faster than ``torch.func``'s ``vmap(jacfwd)`` for the small
+  systems of model-based RL (``scripts/bench.py``), whose per-call overhead dominates there. It
+  requires the callable to treat rows independently (true of dynamics and costs; not of, e.g.,
+  batch normalisation in training mode).
 - ``"func"``: ``torch.func`` ``vmap(jacfwd)`` / ``vmap(jacfwd(jacrev))``, exact per point.
 - ``"fd"``: central finite differences in one batched call, for black-box dynamics.
 

@@ -33,7 +33,6 @@ improvement below ``tol`` times the cost.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -189,7 +188,7 @@ def box_qp(
         not clamped at a bound, and whether the free block of H was positive definite.
     """
     lower, upper = torch.broadcast_tensors(lower, upper, g)[:2]
-    x, free, ok = _box_qp(*(_np(t) for t in (H, g, lower, upper)), iterations)
+    x, free, ok = _box_qp(_np(H), _np(g), _np(lower), _np(upper), iterations)
     return _tensor(x, g.device), _tensor(free, g.device), _tensor(ok, g.device)
 
 

@@ -226,13 +226,15 @@ class GaussianEnsemble:
         net, E, Nt = self.net, c.members, len(train)
         decay = list(net.weights)
         other = list(net.biases) + [net.max_logvar, net.min_logvar]
+        # fused: one kernel for all parameters' updates (CPU and CUDA), not a loop over tensors
         opt = torch.optim.Adam([{"params": decay, "weight_decay": c.weight_decay},
-                                {"params": other, "weight_decay": 0.0}], lr=c.learning_rate)
+                                {"params": other, "weight_decay": 0.0}], lr=c.learning_rate, fused=True)
         if c.bootstrap:
             base = torch.randint(Nt, (E, Nt), generator=g)
         else:
             base = torch.arange(Nt).expand(E, Nt)
         base = base.to(dev)
+        ZY, d = torch.cat((Z, Y), dim=-1), Z.shape[-1]
         best_mse = self._holdout_mse(Zh, Yh)
         best = [p.detach().clone() for p in net.parameters()]
         bad_epochs, epochs_run, train_loss = 0, 0, float("nan")
@@ -242,9 +244,9 @@ class GaussianEnsemble:
             total, steps = torch.zeros((), device=dev), 0
             net.train()
             for s in range(0, Nt, c.batch_size):
-                bi = idx[:, s:s + c.batch_size]  # (E, b)
-                mu, logvar = net(Z[bi])
-                nll = _gaussian_nll(mu, logvar, Y[bi])  # (E,)
+                zy = ZY[idx[:, s:s + c.batch_size]]  # (E, b, d + n): inputs and targets in one gather
+                mu, logvar = net(zy[..., :d])
+                nll = _gaussian_nll(mu, logvar, zy[..., d:])  # (E,)
                 loss = nll.sum() + 0.01 * (net.max_logvar.sum() - net.min_logvar.sum())
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
