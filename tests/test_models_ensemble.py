@@ -276,3 +276,32 @@ def test_predict_mean_equals_predict(tiny: GaussianEnsemble) -> None:
         torch.testing.assert_close(tiny.predict_mean(x, u), tiny.predict(x, u)[0])
     finally:
         tiny.elites = saved
+
+
+def test_sample_particles_noise_is_the_members_aleatoric_std(tiny: GaussianEnsemble) -> None:
+    """With noise: exactly mean + sqrt(var) * eps of the member's prediction, eps from the generator."""
+    E = tiny.members
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(6, 2 * E, 2, generator=g, dtype=torch.float64)
+    u = torch.randn(6, 2 * E, 1, generator=g, dtype=torch.float64)
+    noisy = tiny.sample_particles(x, u, torch.Generator().manual_seed(4))
+    eps = torch.randn(noisy.shape, generator=torch.Generator().manual_seed(4), dtype=noisy.dtype)
+    mean, var = tiny._predict_rows(x, u, (torch.arange(2 * E) % E).expand(6, 2 * E))
+    torch.testing.assert_close(noisy, mean + var.sqrt() * eps)
+
+
+def test_folded_weights_follow_refits_and_in_place_updates(tiny: GaussianEnsemble) -> None:
+    """The cached folded copy is rebuilt when a weight changes in place or the elites change."""
+    x = torch.randn(4, 2, dtype=torch.float64)
+    u = torch.randn(4, 1, dtype=torch.float64)
+    before = tiny.predict_mean(x, u)
+    with torch.no_grad():
+        tiny.net.weights[-1].mul_(1.5)  # as an optimiser step would
+    try:
+        after = tiny.predict_mean(x, u)
+        assert not torch.allclose(before, after)
+        torch.testing.assert_close(after, tiny.predict(x, u)[0])
+    finally:
+        with torch.no_grad():
+            tiny.net.weights[-1].div_(1.5)
+    torch.testing.assert_close(tiny.predict_mean(x, u), before)

@@ -113,14 +113,14 @@ class PETSPolicy(EnsemblePolicy):
         self.mid = (0.5 * (self.u_low + self.u_high)).to(self.dtype)
         self._U: Tensor | None = None
         self._elites: Tensor | None = None
-        self._rows = 0
+        self._rows = [0]  # a list: assigning an attribute of an nn.Module costs ~10 us per model step
 
     def reset_planner(self) -> None:
         self._U, self._elites = None, None
 
     def step(self, x: Tensor, u: Tensor) -> Tensor:
         """One model step of the planner's rollouts (TS-infinity particles or the mean)."""
-        self._rows += x.shape[:-1].numel()
+        self._rows[0] += x.shape[:-1].numel()
         if self.particles > 1:
             return self.model.sample_particles(x, u, self.generator)
         return self.model.predict_mean(x, u)
@@ -137,7 +137,7 @@ class PETSPolicy(EnsemblePolicy):
                 U0[starts] = fresh[starts]
                 elites = None
         kwargs: dict[str, Any] = {"generator": self.generator}
-        self._rows = 0
+        self._rows[0] = 0
         if self.planner_name == "icem":
             kwargs["elites"] = elites
         result = self.solver(self.with_termination(self.step), self.cost, x0, U0, self.config, **kwargs)
@@ -145,7 +145,7 @@ class PETSPolicy(EnsemblePolicy):
         if self.planner_name == "icem":
             self._elites = shift(result.info["elites"], 1)
         info = {"iterations": float(result.iterations), "predicted_return": float(-result.cost.mean()),
-                "model_rows": float(self._rows)}
+                "model_rows": float(self._rows[0])}
         return result.U[:, 0].to(torch.float64), info
 
     def _planner_state(self) -> dict[str, Any]:

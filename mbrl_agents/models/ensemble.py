@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -141,6 +141,23 @@ class _EnsembleMLP(nn.Module):
 def _gaussian_nll(mu: Tensor, logvar: Tensor, y: Tensor) -> Tensor:
     """Per-member mean Gaussian NLL (without the constant), ``(E,)``."""
     return 0.5 * ((y - mu).pow(2) * torch.exp(-logvar) + logvar).mean(dim=(1, 2))
+
+
+class _Folded(NamedTuple):
+    """Elite weights with the normalisation folded in (see :meth:`GaussianEnsemble._folded`)."""
+
+    weights: list[Tensor]
+    """Per layer ``(E_el, d_l, d_l+1)``."""
+    biases: list[Tensor]
+    """Per layer ``(E_el, 1, d_l+1)`` (the mixture layout has none for the last layer)."""
+    offset: Tensor | None
+    """Mixture layout: ``(n,)`` added after the sum over members."""
+    max_logvar: Tensor | None = None
+    """Member layout: ``(E_el, 1, n)`` soft upper bound of the normalised log-variance."""
+    min_logvar: Tensor | None = None
+    """Member layout: ``(E_el, 1, n)`` soft lower bound."""
+    noise_scale: Tensor | None = None
+    """Member layout: ``(n,)`` ``sqrt(var_scale) out_std``: state std per ``exp(logvar / 2)``."""
 
 
 class GaussianEnsemble:
@@ -387,48 +404,65 @@ class GaussianEnsemble:
         """The elite mixture's mean ``(..., n)`` only: :meth:`predict`'s mean at a fraction of the cost.
 
         The hot path of planners on the mean model (iLQR). It runs a copy of the elites' weights
-        in ``x``'s dtype and device with the input normalisation folded into the first layer and
-        the output de-normalisation and the mean over members into the last (only the mean half of
-        it): no variance heads, no dtype round trips. The copy is rebuilt whenever the weights,
-        the elites or the normalisation change. Differentiable w.r.t. ``x`` and ``u`` (not w.r.t.
-        the network's weights: train through :meth:`fit`).
+        in ``x``'s dtype and device (see :meth:`_folded`) with the output de-normalisation and the
+        mean over members folded into the last layer (only the mean half of it): no variance
+        heads, no dtype round trips. Differentiable w.r.t. ``x`` and ``u`` (not w.r.t. the
+        network's weights: train through :meth:`fit`).
         """
         self._check_fitted()
-        weights, biases, offset = self._mean_weights(x)
+        f = self._folded(x.dtype, x.device, mixture=True)
         z = self.transform.features(x, u)
         batch = z.shape[:-1]
-        h = z.reshape(1, -1, z.shape[-1]).expand(weights[0].shape[0], -1, -1)
-        for w, b in zip(weights[:-1], biases, strict=True):
+        h = z.reshape(1, -1, z.shape[-1]).expand(f.weights[0].shape[0], -1, -1)
+        for w, b in zip(f.weights[:-1], f.biases, strict=True):
             h = self.net.act(torch.bmm(h, w) + b)  # faster than baddbmm at planning sizes
-        return x + (torch.bmm(h, weights[-1]).sum(0) + offset).reshape(*batch, self.n)
+        return x + (torch.bmm(h, f.weights[-1]).sum(0) + f.offset).reshape(*batch, self.n)
 
-    def _mean_weights(self, like: Tensor) -> tuple[list[Tensor], list[Tensor], Tensor]:
-        """The folded elite weights of :meth:`predict_mean` in ``like``'s dtype and device (cached)."""
+    def _folded(self, dtype: torch.dtype, device: torch.device, mixture: bool) -> _Folded:
+        """The elites' weights with the normalisation folded in, in ``dtype`` on ``device`` (cached).
+
+        The first layer acts on raw features: ``((z - m) / s) W + b = z (W / s) + (b - (m / s) W)``.
+        ``mixture``: the last layer keeps only its mean half, scaled by ``out_std / E_el`` so that
+        the sum over members plus ``offset`` is the de-normalised mixture mean (minus ``x``).
+        Otherwise the last layer's mean half is de-normalised per member (``out_mean`` in its
+        bias) and ``noise_scale`` turns ``exp(logvar / 2)`` into a standard deviation of the state.
+        A copy is rebuilt whenever the weights, the elites, the normalisation or the variance
+        scale change (optimiser steps and ``load_state_dict`` bump tensor versions; refits
+        assign new tensors).
+        """
         t = self.transform
-        params = getattr(self, "_mean_params", None)
+        params = getattr(self, "_folded_params", None)
         if params is None or params[0] is not self.net:  # the parameter list, read once per network
             params = (self.net, list(self.net.parameters()))
-            self._mean_params = params
-        # in-place updates (optimiser steps, load_state_dict) bump _version; new tensors change id
-        key = (like.dtype, like.device, [p._version for p in params[1]],
-               [(id(v), v._version) for v in (self.elites, t.in_mean, t.in_std, t.out_mean, t.out_std)])
-        cached = getattr(self, "_mean_cache", None)
-        if cached is not None and cached[0] == key:
-            return cached[1]
+            self._folded_params = params
+        key = (dtype, device, [p._version for p in params[1]],
+               [(id(v), v._version) for v in (self.elites, t.in_mean, t.in_std, t.out_mean, t.out_std,
+                                               self.var_scale)])
+        cache: dict[bool, tuple[Any, _Folded]] = self.__dict__.setdefault("_folded_cache", {})
+        hit = cache.get(mixture)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        n = self.n
         with torch.no_grad():
             el = self.elites.to(self.device)
-            ws = [w[el].to(like.device, like.dtype) for w in self.net.weights]
-            bs = [b[el].to(like.device, like.dtype) for b in self.net.biases]
+            ws = [w[el].to(device, dtype) for w in self.net.weights]
+            bs = [b[el].to(device, dtype) for b in self.net.biases]
             mean_in, std_in = t.in_mean.to(ws[0]), t.in_std.to(ws[0])
-            # first layer on raw features: ((z - m) / s) W + b = z (W / s) + (b - (m / s) W)
             bs[0] = bs[0] - ((mean_in / std_in) @ ws[0])[:, None, :]
             ws[0] = ws[0] / std_in[:, None]
-            # last layer, mean half: mean_e (h W_e + b_e) std + out_mean
-            scale = t.out_std.to(ws[0]) / len(el)
-            ws[-1] = ws[-1][..., : self.n] * scale
-            offset = (bs[-1][..., : self.n] * scale).sum(0)[0] + t.out_mean.to(ws[0])
-            folded = (ws, bs[:-1], offset)
-        self._mean_cache = (key, folded)
+            std_out, mean_out = t.out_std.to(ws[0]), t.out_mean.to(ws[0])
+            if mixture:
+                scale = std_out / len(el)
+                ws[-1] = ws[-1][..., :n] * scale
+                offset = (bs[-1][..., :n] * scale).sum(0)[0] + mean_out
+                folded = _Folded(ws, bs[:-1], offset)
+            else:
+                ws[-1] = torch.cat((ws[-1][..., :n] * std_out, ws[-1][..., n:]), dim=-1)
+                bs[-1] = torch.cat((bs[-1][..., :n] * std_out + mean_out, bs[-1][..., n:]), dim=-1)
+                folded = _Folded(ws, bs, None, self.net.max_logvar[el].to(device, dtype),
+                                 self.net.min_logvar[el].to(device, dtype),
+                                 self.var_scale.to(device, dtype).sqrt() * std_out)
+        cache[mixture] = (key, folded)
         return folded
 
     def _predict_rows(self, x: Tensor, u: Tensor, member: Tensor) -> tuple[Tensor, Tensor]:
@@ -534,25 +568,31 @@ class GaussianEnsemble:
         if K % Ee:
             raise ValueError(f"sample_particles needs a particle count that is a multiple of the "
                              f"{Ee} elites, got {K}")
-        z = self.transform.inputs(x, u).to(self.device, torch.float32)  # (..., K, d)
-        d, lead = z.shape[-1], batch[:-1]
-        z = z.reshape(-1, K // Ee, Ee, d).permute(2, 0, 1, 3).reshape(Ee, -1, d)
-        if Ee == self.members:
-            mu, logvar = self.net(z)
-        else:
-            mu, logvar = self._forward_subset(z, self.elites.to(self.device))
-        n = self.n
-
-        def back(t: Tensor) -> Tensor:
-            return t.reshape(Ee, -1, K // Ee, n).permute(1, 2, 0, 3).reshape(*lead, K, n)
-
-        x = x if x.shape[:-1] == batch else x.expand(*batch, n)
-        mean, var = self._to_state(x, back(mu), back(logvar))
+        # the network's own dtype (float32), the normalisation folded into the weights
+        f = self._folded(torch.float32, self.device, mixture=False)
+        assert f.max_logvar is not None and f.min_logvar is not None and f.noise_scale is not None
+        z = self.transform.features(x, u).to(self.device, torch.float32)  # (..., K, d)
+        d, lead, n = z.shape[-1], batch[:-1], self.n
+        h = z.reshape(-1, K // Ee, Ee, d).permute(2, 0, 1, 3).reshape(Ee, -1, d)
+        last = len(f.weights) - 1
+        for i, (w, b) in enumerate(zip(f.weights, f.biases, strict=True)):
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = self.net.act(h)
+        delta, logvar = h[..., :n], h[..., n:]
+        if noise:
+            logvar = f.max_logvar - F.softplus(f.max_logvar - logvar)
+            logvar = f.min_logvar + F.softplus(logvar - f.min_logvar)
+            delta = torch.cat((delta, torch.exp(0.5 * logvar) * f.noise_scale), dim=-1)
+        # back from (member, row, .) to the particles' layout (..., K, .)
+        out = delta.reshape(Ee, -1, K // Ee, delta.shape[-1]).permute(1, 2, 0, 3)
+        out = out.reshape(*lead, K, delta.shape[-1]).to(x.device, x.dtype)
+        mean = x + out[..., :n]
         if not noise:
             return mean
         gdev = generator.device if generator is not None else torch.device("cpu")
         eps = torch.randn(mean.shape, generator=generator, device=gdev, dtype=mean.dtype)
-        return mean + var.sqrt() * eps.to(mean.device)
+        return torch.addcmul(mean, out[..., n:], eps.to(mean.device))
 
     def _forward_subset(self, z: Tensor, members: Tensor) -> tuple[Tensor, Tensor]:
         """The network of ``members (E',)`` only, on ``z (E', B, d)``."""
