@@ -411,6 +411,7 @@ class GaussianEnsemble:
         """
         self._check_fitted()
         f = self._folded(x.dtype, x.device, mixture=True)
+        assert f.offset is not None
         z = self.transform.features(x, u)
         batch = z.shape[:-1]
         h = z.reshape(1, -1, z.shape[-1]).expand(f.weights[0].shape[0], -1, -1)
