@@ -276,3 +276,172 @@ def test_gp_dynamics_is_a_forward_model_of_the_pendulum() -> None:
     torch.testing.assert_close(clone.predict(held.obs, held.act)[0], mean)
     draw = model.sample(held.obs, held.act, torch.Generator().manual_seed(1))
     assert draw.shape == mean.shape and torch.isfinite(draw).all()
+
+
+def _textbook_moment_match(gp: GaussianProcess, mu: torch.Tensor, Sigma: torch.Tensor,
+                           include_noise: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The formulas of Deisenroth's thesis (sec. 2.3.2), one output / pair at a time, with explicit
+    inverses and determinants: the independent reference of the fused implementation."""
+    post = gp.posterior()
+    Z, beta, W = post.inputs, post.beta, post.inv_kernel
+    ls, sf2, sn2 = post.lengthscales, post.signal_var, post.noise_var
+    E, D = ls.shape
+    eye = torch.eye(D, dtype=F64)
+    nu = Z - mu
+    mean, io, k = [], [], []
+    for a in range(E):
+        Lam = torch.diag(ls[a] ** 2)
+        iSL = torch.linalg.inv(Sigma + Lam)
+        q = sf2[a] / torch.linalg.det(Sigma @ torch.linalg.inv(Lam) + eye).sqrt() \
+            * torch.exp(-0.5 * ((nu @ iSL) * nu).sum(1))
+        mean.append(beta[a] @ q)
+        io.append(Sigma @ iSL @ (nu.T @ (beta[a] * q)))
+        k.append(sf2[a] * torch.exp(-0.5 * ((nu / ls[a]) ** 2).sum(1)))
+    m = torch.stack(mean)
+    cov = torch.zeros(E, E, dtype=F64)
+    for a in range(E):
+        for b in range(E):
+            iLa, iLb = torch.diag(ls[a] ** -2), torch.diag(ls[b] ** -2)
+            R = Sigma @ (iLa + iLb) + eye
+            zeta = (nu @ iLa)[:, None, :] + (nu @ iLb)[None, :, :]  # (M, M, D)
+            Q = (k[a][:, None] * k[b][None, :] / torch.linalg.det(R).sqrt()
+                 * torch.exp(0.5 * ((zeta @ torch.linalg.inv(R) @ Sigma) * zeta).sum(-1)))
+            c = beta[a] @ Q @ beta[b] - m[a] * m[b]
+            if a == b:
+                c = c + sf2[a] - (W[a] * Q).sum() + (sn2[a] if include_noise else 0.0)
+            cov = cov.index_put((torch.tensor([a]), torch.tensor([b])), c.reshape(1))
+    return m, cov, torch.stack(io, 1)
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+def test_moment_matching_matches_the_textbook_formulas(sparse: bool) -> None:
+    """The fused implementation (one Cholesky for all small matrices, pair sums with Jacobians,
+    the hand-written reverse pass) against the thesis' formulas: values, and gradients w.r.t. mu,
+    Sigma and the log hyper-parameters (the three code paths: no grad, fused reverse pass,
+    autograd)."""
+    cfg = GPConfig(max_points=10, inducing_points=12, seed=2) if sparse else None
+    gp = _fixed_gp(15, 3, cfg)
+    g = torch.Generator().manual_seed(7)
+    mu, Sigma = _random_gaussian(3, g)
+    for noise in (True, False):
+        with torch.no_grad():
+            for a, b in zip(moment_match(gp, mu, Sigma, noise), _textbook_moment_match(gp, mu, Sigma, noise)):
+                torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-9)
+    weights = [torch.randn(s, generator=g, dtype=F64) for s in ((2,), (2, 2), (3, 2))]
+
+    def loss(fn, m, S):  # a generic scalar of all three outputs
+        return sum((o * w).sum() for o, w in zip(fn(gp, m, S), weights))
+
+    m0, S0 = mu.clone().requires_grad_(), Sigma.clone().requires_grad_()
+    ours = torch.autograd.grad(loss(moment_match, m0, S0), (m0, S0))
+    ref = torch.autograd.grad(loss(_textbook_moment_match, m0, S0), (m0, S0))
+    sym = [lambda t: t, lambda t: 0.5 * (t + t.T)]  # only d/dSigma's symmetric part is defined
+    for a, b, s in zip(ours, ref, sym):
+        torch.testing.assert_close(s(a), s(b), atol=1e-9, rtol=1e-7)
+    params = [p.clone().requires_grad_() for p in gp.parameters()]
+    gp.log_lengthscales, gp.log_signal_var, gp.log_noise_var = params
+    ours = torch.autograd.grad(loss(moment_match, mu, Sigma), params)
+    ref = torch.autograd.grad(loss(_textbook_moment_match, mu, Sigma), params)
+    for a, b in zip(ours, ref):
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-7)
+
+
+def test_moment_matching_batched_gradients_and_bad_sigma() -> None:
+    # the fused reverse pass over a broadcast batch (mu (2, 3, D) with Sigma (3, D, D)), by
+    # central finite differences, for a GP with three outputs (diagonal and off-diagonal pairs)
+    X, _ = _data(20, 3)
+    Y = torch.stack((torch.sin(X[:, 0]), torch.cos(X[:, 1]), X[:, 2] * X[:, 0]), 1)
+    gp = GaussianProcess()
+    gp.set_data(X, Y)
+    gp.set_hyperparameters(torch.tensor([[1.0, 0.7, 1.5], [0.8, 1.2, 0.9], [1.1, 0.6, 1.3]], dtype=F64),
+                           torch.tensor([1.2, 0.6, 0.9], dtype=F64),
+                           torch.tensor([0.01, 0.02, 0.03], dtype=F64))
+    g = torch.Generator().manual_seed(3)
+    mu = 0.5 * torch.randn(2, 3, 3, generator=g, dtype=F64)
+    A = torch.randn(3, 3, 3, generator=g, dtype=F64)
+    Sigma = 0.2 * A @ A.transpose(-1, -2) + 0.05 * torch.eye(3, dtype=F64)
+
+    def f(m: torch.Tensor, S: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return moment_match(gp, m, 0.5 * (S + S.transpose(-1, -2)))
+
+    assert torch.autograd.gradcheck(f, (mu.clone().requires_grad_(), Sigma.clone().requires_grad_()))
+    with torch.no_grad():
+        plain = moment_match(gp, mu, Sigma)
+    fused = moment_match(gp, mu.clone().requires_grad_(), Sigma)
+    for a, b in zip(plain, fused):
+        torch.testing.assert_close(a, b.detach(), atol=1e-12, rtol=0)
+    # float32 inputs: a converted (memoised) copy of the posterior
+    low = moment_match(gp, mu.float(), Sigma.float())
+    assert low[0].dtype == torch.float32
+    torch.testing.assert_close(low[0].double(), plain[0], atol=1e-4, rtol=1e-4)
+    assert gp.posterior().to(mu.float()) is gp.posterior().to(mu.float())
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        moment_match(gp, mu[0, 0], -10 * torch.eye(3, dtype=F64))
+
+
+def test_exact_log_ml_gradient_and_kernel() -> None:
+    """The analytic gradient of the exact log ML against autograd through a dense Cholesky
+    formula and central finite differences; the augmented-product kernel against its definition."""
+    X, Y = _data(30, 3)
+    gp = GaussianProcess()
+    gp.set_data(X, Y)
+    gp.set_hyperparameters(torch.tensor([[1.0, 0.7, 1.5], [0.8, 1.2, 0.9]], dtype=F64),
+                           torch.tensor([1.2, 0.6], dtype=F64), torch.tensor([0.01, 0.02], dtype=F64))
+    params = [p.clone().requires_grad_() for p in gp.parameters()]
+
+    def lml(*p: torch.Tensor) -> torch.Tensor:
+        gp.log_lengthscales, gp.log_signal_var, gp.log_noise_var = p
+        return gp.log_marginal_likelihood()
+
+    def dense(*p: torch.Tensor) -> torch.Tensor:
+        ls, sf2, sn2 = p[0].exp(), p[1].exp(), p[2].exp()
+        d = (X[:, None, :] - X[None, :, :])[None] / ls[:, None, None, :]
+        K = sf2[:, None, None] * torch.exp(-0.5 * (d * d).sum(-1))
+        K = K + sn2[:, None, None] * torch.eye(30, dtype=F64)
+        L = torch.linalg.cholesky(K)
+        alpha = torch.cholesky_solve(Y.T[..., None], L)[..., 0]
+        return (-0.5 * (Y.T * alpha).sum() - torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum()
+                - 0.5 * Y.numel() * np.log(2 * np.pi))
+
+    torch.testing.assert_close(lml(*params), dense(*params), atol=1e-9, rtol=1e-12)
+    for a, b in zip(torch.autograd.grad(lml(*params), params), torch.autograd.grad(dense(*params), params)):
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-9)
+    assert torch.autograd.gradcheck(lml, tuple(params))
+    ls, sf2 = gp.lengthscales.detach(), gp.signal_var.detach()
+    X2 = X[:7] + 0.3
+    d = (X[:, None, :] - X2[None, :, :])[None] / ls[:, None, None, :]
+    expected = sf2[:, None, None] * torch.exp(-0.5 * (d * d).sum(-1))
+    torch.testing.assert_close(se_kernel(X, X2, ls, sf2), expected, atol=1e-13, rtol=1e-12)
+    info = GaussianProcess(GPConfig(iterations=10)).fit(X, Y)
+    assert 1 <= info["evaluations"] <= 10 * 1.25 + 1
+
+
+def test_moment_matching_batch_chunks_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The pair sums run the batch in cache-sized chunks: one-element chunks give the same
+    moments and gradients (w.r.t. mu, Sigma and the hyper-parameters) as one chunk."""
+    import mbrl_agents.models.moment_matching as mm
+
+    gp = _fixed_gp(15, 3)
+    g = torch.Generator().manual_seed(5)
+    pairs = [_random_gaussian(3, g) for _ in range(3)]
+    mu = torch.stack([p[0] for p in pairs])
+    Sigma = torch.stack([p[1] for p in pairs])
+
+    def run() -> list[torch.Tensor]:
+        params = [p.detach().clone().requires_grad_() for p in gp.parameters()]
+        gp.log_lengthscales, gp.log_signal_var, gp.log_noise_var = params
+        m, S = mu.clone().requires_grad_(), Sigma.clone().requires_grad_()
+        out = moment_match(gp, m, S)
+        grads = torch.autograd.grad(sum(o.square().sum() for o in out), [m, S, *params])
+        for p in gp.parameters():
+            p.requires_grad_(False)
+        m2, S2 = mu.clone().requires_grad_(), Sigma.clone().requires_grad_()
+        fused = torch.autograd.grad(sum(o.square().sum() for o in moment_match(gp, m2, S2)), [m2, S2])
+        with torch.no_grad():
+            plain = moment_match(gp, mu, Sigma)
+        return [*(o.detach() for o in out), *grads, *fused, *plain]
+
+    whole = run()
+    monkeypatch.setattr(mm, "_BUFFER_ELEMENTS", 1)
+    for a, b in zip(run(), whole):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)

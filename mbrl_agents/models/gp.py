@@ -12,8 +12,16 @@ Own Cholesky code rather than GPyTorch: PILCO's moment matching
 (:mod:`mbrl_agents.models.moment_matching`) needs the kernel's hyper-parameters and the
 Cholesky-based quantities ``beta = (K + sn^2 I)^-1 y`` and ``(K + sn^2 I)^-1`` directly, per output
 and differentiable w.r.t. the hyper-parameters. Own code exposes exactly those (as
-:class:`GPPosterior`), has no lazy-tensor or likelihood indirection to unwrap, no extra dependency
-(GPyTorch is not installed), and is a few hundred lines.
+:class:`GPPosterior`), has no lazy-tensor or likelihood indirection to unwrap, no extra dependency,
+and is a few hundred lines. (``scripts/bench.py --only models_gp`` fits and predicts with GPyTorch
+side by side, where it is installed: same optimum, predictions equal to ~1e-14 at equal
+hyper-parameters.)
+
+Speed: all ``E`` outputs are fitted at once, as ``(E, N, N)`` batches. The kernel is one batched
+product of augmented factors and one in-place ``exp`` (:func:`se_kernel`). The exact log marginal
+likelihood has an analytic gradient (:class:`_ExactLogML`: one ``cholesky_inverse`` and a few
+``(E, N, N)`` passes instead of autograd through the Cholesky and the kernel), so an L-BFGS or Adam
+iteration costs about one Cholesky and one inverse of the ``E`` kernel matrices.
 
 Every predictor, exact or sparse, is written in the one form moment matching consumes::
 
@@ -31,11 +39,12 @@ seeded k-means of the (standardised) inputs; prediction is the matching DTC/VFE 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from mbrl_agents.models.base import IOTransform
 from mbrl_agents.models.data import DataError, Transitions
@@ -88,21 +97,37 @@ class GPPosterior:
     """``(E,)`` noise variances ``sn^2`` (floored)."""
     chol: Tensor | None
     """``(E, M, M)`` lower Cholesky factor of ``K + sn^2 I`` (exact GP only, else None)."""
+    cache: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    """Quantities derived from this posterior, memoised by their consumers (e.g. moment matching's
+    per-posterior constants, and :meth:`to`'s converted copies); empty on a fresh posterior."""
 
     def to(self, like: Tensor) -> GPPosterior:
-        """A copy in the dtype and on the device of ``like``."""
+        """This posterior in the dtype and on the device of ``like`` (itself if they match; a
+        converted copy, memoised in :attr:`cache`, otherwise)."""
+        if self.beta.dtype == like.dtype and self.beta.device == like.device:
+            return self
+        key = f"to:{like.dtype}:{like.device}"
+        if key in self.cache:
+            return self.cache[key]
+
         def c(t: Tensor | None) -> Tensor | None:
             return None if t is None else t.to(dtype=like.dtype, device=like.device)
 
         def t(x: Tensor) -> Tensor:
             return x.to(dtype=like.dtype, device=like.device)
 
-        return GPPosterior(t(self.inputs), t(self.beta), t(self.inv_kernel), t(self.lengthscales),
-                           t(self.signal_var), t(self.noise_var), c(self.chol))
+        out = GPPosterior(t(self.inputs), t(self.beta), t(self.inv_kernel), t(self.lengthscales),
+                          t(self.signal_var), t(self.noise_var), c(self.chol))
+        self.cache[key] = out
+        return out
 
 
 def se_kernel(x1: Tensor, x2: Tensor, lengthscales: Tensor, signal_var: Tensor) -> Tensor:
     """SE-ARD kernel matrices, one per output.
+
+    The exponent ``log s^2 - |a_i - b_j|^2 / 2`` (``a = x1 / l``, ``b = x2 / l``) is one batched
+    matrix product of augmented factors, ``[a, -|a|^2/2, 1] . [b, 1, log s^2 - |b|^2/2]``, followed
+    by one in-place ``exp``: two passes over the ``(E, N1, N2)`` result. Differentiable.
 
     Args:
         x1: ``(N1, D)``.
@@ -113,10 +138,12 @@ def se_kernel(x1: Tensor, x2: Tensor, lengthscales: Tensor, signal_var: Tensor) 
     Returns:
         ``(E, N1, N2)``.
     """
-    a = x1[None] / lengthscales[:, None, :]
-    b = x2[None] / lengthscales[:, None, :]
-    d2 = (a * a).sum(-1)[..., :, None] + (b * b).sum(-1)[..., None, :] - 2 * a @ b.transpose(-1, -2)
-    return signal_var[:, None, None] * torch.exp(-0.5 * d2.clamp_min(0.0))
+    a = x1[None] / lengthscales[:, None, :]  # (E, N1, D)
+    b = x2[None] / lengthscales[:, None, :]  # (E, N2, D)
+    left = torch.cat((a, -0.5 * (a * a).sum(-1, keepdim=True), torch.ones_like(a[..., :1])), -1)
+    right = torch.cat((b, torch.ones_like(b[..., :1]),
+                       signal_var.log()[:, None, None] - 0.5 * (b * b).sum(-1, keepdim=True)), -1)
+    return (left @ right.transpose(-1, -2)).exp_()
 
 
 def safe_cholesky(A: Tensor, jitter: float = 1e-10, tries: int = 8) -> Tensor:
@@ -137,6 +164,50 @@ def safe_cholesky(A: Tensor, jitter: float = 1e-10, tries: int = 8) -> Tensor:
             return L
         eps *= 10
     raise torch.linalg.LinAlgError(f"Cholesky failed even with relative jitter {eps / 10:g}")
+
+
+class _ExactLogML(torch.autograd.Function):
+    """Exact log marginal likelihood per output with its analytic gradient.
+
+    Forward: one batched Cholesky of ``K_a + sn_a^2 I (E, N, N)``. Backward, with
+    ``A_a = alpha_a alpha_a^T - (K_a + sn_a^2 I)^-1`` and ``B_a = A_a o K_a`` (``o``: elementwise)::
+
+        d lml_a / d sn_a^2 = tr(A_a) / 2,       d lml_a / d s_a^2 = sum(B_a) / (2 s_a^2),
+        d lml_a / d l_ad   = sum_ij B_a,ij (x_id - x_jd)^2 / (2 l_ad^3)
+                           = (2 r_a . x_d^2 - 2 x_d^T B_a x_d) / (2 l_ad^3),   r_a = B_a 1,
+
+    i.e. one ``cholesky_inverse``, a few passes over ``(E, N, N)`` and one ``(E, N, N) @ (N, D)``
+    product, instead of autograd through the Cholesky and the kernel's graph.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, lengthscales: Tensor, signal_var: Tensor, noise_var: Tensor, X: Tensor,
+                Y: Tensor, jitter: float, tries: int) -> Tensor:
+        """``lml (E,)`` for ``lengthscales (E, D)``, ``signal_var (E,)``, ``noise_var (E,)``, inputs
+        ``X (N, D)`` (best centred: the kernel is translation invariant) and targets ``Y (N, E)``."""
+        N = X.shape[0]
+        K = se_kernel(X, X, lengthscales, signal_var)  # (E, N, N) noise-free
+        Kn = K.clone()
+        Kn.diagonal(dim1=-2, dim2=-1).add_(noise_var[:, None])
+        L = safe_cholesky(Kn, jitter, tries)
+        y = Y.T  # (E, N)
+        alpha = torch.cholesky_solve(y[..., None], L)[..., 0]
+        logdet = torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+        ctx.save_for_backward(K, L, alpha, lengthscales, signal_var, X)
+        return -0.5 * (y * alpha).sum(-1) - logdet - 0.5 * N * _LOG_2PI
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
+        K, L, alpha, ls, sf2, X = ctx.saved_tensors
+        A = torch.baddbmm(torch.cholesky_inverse(L), alpha[:, :, None], alpha[:, None, :], beta=-1.0)
+        d_noise = 0.5 * torch.diagonal(A, dim1=-2, dim2=-1).sum(-1)  # (E,)
+        B = A.mul_(K)  # (E, N, N), symmetric
+        d_signal = 0.5 * B.sum((-1, -2)) / sf2
+        r = B.sum(-1)  # (E, N)
+        quad = r @ (X * X) - (X[None] * (B @ X)).sum(-2)  # (E, D): sum_ij B_ij (x_i - x_j)^2 / 2
+        d_ls = quad / ls ** 3
+        return grad[:, None] * d_ls, grad * d_signal, grad * d_noise, None, None, None, None
 
 
 def _check_finite(name: str, t: Tensor) -> None:
@@ -299,11 +370,8 @@ class GaussianProcess:
         y = Y.T  # (E, N)
         c = self.config
         if self.Z is None:
-            K = se_kernel(X, X, ls, sf2) + sn2[:, None, None] * torch.eye(N, dtype=X.dtype)
-            L = safe_cholesky(K, c.jitter, c.max_jitter_tries)
-            alpha = torch.linalg.solve_triangular(L, y[..., None], upper=False)[..., 0]
-            logdet = torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-            return (-0.5 * (alpha * alpha).sum(-1) - logdet - 0.5 * N * _LOG_2PI).sum()
+            lml = _ExactLogML.apply(ls, sf2, sn2, X - X.mean(0), Y, c.jitter, c.max_jitter_tries)
+            return lml.sum()
         Lu, A, LB, cvec = self._sparse_factors()
         logdet_B = torch.log(torch.diagonal(LB, dim1=-2, dim2=-1)).sum(-1)
         lml = (-0.5 * N * (_LOG_2PI + sn2.log()) - logdet_B - 0.5 * (y * y).sum(-1) / sn2
@@ -335,7 +403,8 @@ class GaussianProcess:
             Y: ``(N, E)`` targets.
 
         Returns:
-            ``{"log_ml_before", "log_ml_after", "n_points", "sparse"}`` (log ML summed over outputs).
+            ``{"log_ml_before", "log_ml_after", "n_points", "sparse", "evaluations"}`` (log ML summed
+            over outputs; ``evaluations``: log-ML-and-gradient evaluations the optimiser made).
 
         Raises:
             DataError: see :meth:`set_data`.
@@ -347,8 +416,11 @@ class GaussianProcess:
         with torch.no_grad():
             before = float(self.log_marginal_likelihood())
         start = [p.detach().clone() for p in params]
+        evaluations = 0
 
         def loss() -> Tensor:
+            nonlocal evaluations
+            evaluations += 1
             return -self.log_marginal_likelihood() / N
 
         c = self.config
@@ -387,7 +459,7 @@ class GaussianProcess:
             after = before
         self._cache = None
         return {"log_ml_before": before, "log_ml_after": after, "n_points": float(N),
-                "sparse": float(self.sparse)}
+                "sparse": float(self.sparse), "evaluations": float(evaluations)}
 
     # ------------------------------------------------------------------------------ prediction
     def posterior(self) -> GPPosterior:
