@@ -4,11 +4,22 @@ Every ``replan_every`` steps, iLQR (box-DDP, warm-started with the shifted previ
 on the ensemble's moment-matched mean ``x' = E[f(x, u)]``; in between the action is
 ``clip(U_j + K_j (x - X_j))`` from the plan's feedback gains (:class:`~mbrl_agents.control.mpc.MPC`).
 Planning runs in float64 (the ensemble's networks stay float32; Jacobians come through autograd).
+
+A plan without a warm start -- the first decision of an episode, and the first after every refit
+of the model, whose old plan was made on another model -- is a **multi-start** solve: iLQR runs
+from several initial action sequences at once (one batched :func:`~mbrl_agents.control.ilqr`
+call: the mid action, the two bounds held constant, seeded uniform-random sequences, and the old
+plan where there is one) and the lowest-cost plan is kept. Why: from a cold start in mid-swing the
+zero sequence can stall in a poor local minimum of the swing-up (exact model, horizon 40, 3
+iterations, ``phi = 2.2, phi_dot = 3``: cost 237 from zeros, 139 from the upper bound held; a
+learned model after 600 steps showed the same, 237 against 139, even after 30 iterations), while
+along a warm-started closed loop the plan stays at the best of such a batch. The refits every few
+dozen steps made these cold starts frequent during training.
 """
 
 from __future__ import annotations
 
-from dataclasses import fields
+from dataclasses import fields, replace
 from typing import Any
 
 import torch
@@ -17,7 +28,7 @@ from torch import Tensor
 from mbrl_agents.agents.base import ModelBasedAlgorithm
 from mbrl_agents.agents.pets import EnsemblePolicy, ensemble_overrides
 from mbrl_agents.control import ILQRConfig, ilqr
-from mbrl_agents.control.mpc import MPC, MPCConfig
+from mbrl_agents.control.mpc import MPC, MPCConfig, shift
 from mbrl_agents.models.data import Transitions
 from mbrl_agents.models.ensemble import EnsembleConfig
 from mbrl_agents.models.gp import GPConfig, GPDynamics
@@ -27,22 +38,64 @@ from mbrl_agents.types import PlanResult
 MODELS = ("ensemble", "gp")
 
 
+def best_of(result: PlanResult) -> tuple[PlanResult, Tensor]:
+    """The lowest-cost plan per problem of a multi-start solve.
+
+    Args:
+        result: an :func:`~mbrl_agents.control.ilqr` result over ``(S, B)`` problems: ``S``
+            initial action sequences for each of ``B`` systems.
+
+    Returns:
+        ``(plan, index)``: the plan over ``(B,)`` made of each system's cheapest start (the first
+        of equal ones) and the index ``(B,)`` of that start.
+    """
+    index = torch.argmin(result.cost, dim=0)  # argmin returns the first of equal minima
+
+    def pick(t: Tensor) -> Tensor:
+        idx = index.view(1, -1, *([1] * (t.dim() - 2))).expand(1, *t.shape[1:])
+        return torch.gather(t, 0, idx)[0]
+
+    plan = PlanResult(
+        X=pick(result.X), U=pick(result.U),
+        K=None if result.K is None else pick(result.K), k=None if result.k is None else pick(result.k),
+        cost=pick(result.cost), iterations=result.iterations, converged=pick(result.converged),
+        info={"start": index, "start_costs": result.cost},
+    )
+    return plan, index
+
+
 class ILQRPolicy(EnsemblePolicy):
-    """iLQR-MPC on the ensemble mean.
+    """iLQR-MPC on the ensemble mean, with multi-start solves where no warm start exists.
 
     Args (beyond :class:`~mbrl_agents.agents.pets.EnsemblePolicy`'s):
         replan_every: re-plan every this many steps (tube feedback in between).
         ilqr_config: :class:`~mbrl_agents.control.ILQRConfig` overrides (``max_iterations`` ...).
+        multi_start: initial action sequences of a plan without a warm start (episode start, or
+            the first decision after a refit): the mid action, the lower and the upper bound held
+            constant, then uniform-random sequences drawn from the policy's seeded generator
+            (fewer than 3 take the first ones of this list); after a refit the old plan, shifted,
+            is one more. 1 is a single cold start from the mid action.
+        multi_start_iterations: iLQR iterations of such a solve (warm re-plans run
+            ``max_iterations``).
         model: ``"ensemble"`` (default) or ``"gp"`` (:class:`~mbrl_agents.models.gp.GPDynamics`).
         gp: :class:`~mbrl_agents.models.gp.GPConfig` overrides for ``model="gp"``.
+
+    Raises:
+        ValueError: for an unknown model or iLQR setting, or ``multi_start`` /
+            ``multi_start_iterations`` below 1.
     """
 
     def __init__(self, *args: Any, replan_every: int = 1, ilqr_config: dict[str, Any] | None = None,
+                 multi_start: int = 6, multi_start_iterations: int = 3,
                  model: str = "ensemble", gp: dict[str, Any] | None = None, **kwargs: Any) -> None:
         if model not in MODELS:
             raise ValueError(f"unknown model {model!r}; valid: {', '.join(MODELS)}")
+        if int(multi_start) < 1 or int(multi_start_iterations) < 1:
+            raise ValueError(f"need multi_start >= 1 and multi_start_iterations >= 1, got {multi_start}, "
+                             f"{multi_start_iterations}")
         self.model_kind, self.gp_overrides = model, dict(gp or {})
         self.replan_every = int(replan_every)
+        self.multi_start = int(multi_start)
         self.ilqr_overrides = dict(ilqr_config or {})
         super().__init__(*args, **kwargs)
         self.dtype = torch.float64
@@ -53,11 +106,14 @@ class ILQRPolicy(EnsemblePolicy):
         values = {"u_min": self.u_low.to(self.device), "u_max": self.u_high.to(self.device),
                   "max_iterations": 5, "final_gains": self.replan_every > 1, **self.ilqr_overrides}
         self.config = ILQRConfig(**values)
+        self.start_config = replace(self.config, max_iterations=int(multi_start_iterations))
         self.mpc_config = MPCConfig(self.horizon, self.replan_every)
         self._mpc: MPC | None = None
+        self._stale = False  # the plan predates the model's last fit
 
     def reset_planner(self) -> None:
-        self._mpc = None
+        """After a refit: the next decision is a multi-start solve, the old plan one of its starts."""
+        self._stale = True
 
     def _build_model(self) -> Any:
         if self.model_kind == "gp":
@@ -82,32 +138,81 @@ class ILQRPolicy(EnsemblePolicy):
         """The model's mean next observation (differentiable)."""
         return self.model.predict_mean(x, u)
 
-    def _solve(self, x0: Tensor, U0: Tensor) -> PlanResult:
-        return ilqr(self.with_termination(self.mean_step), self.cost, x0, U0, self.config)
+    def _solve(self, x0: Tensor, U0: Tensor, config: ILQRConfig | None = None) -> PlanResult:
+        return ilqr(self.with_termination(self.mean_step), self.cost, x0, U0, config or self.config)
+
+    def initial_sequences(self, batch: int, like: Tensor) -> Tensor:
+        """The ``multi_start`` initial action sequences ``(S, batch, H, m)`` of a cold solve.
+
+        The mid action, the lower and the upper bound (each constant over the horizon), then
+        uniform-random sequences in the action box from the policy's generator (so a seeded
+        policy draws the same ones, and a saved one continues where it stopped).
+        """
+        H, m, S = self.horizon, self.act_dim, self.multi_start
+        lo, hi = self.u_low.to(like), self.u_high.to(like)
+        constants = [0.5 * (lo + hi), lo, hi][:S]
+        seqs = [c.expand(batch, H, m) for c in constants]
+        if S > len(constants):
+            draw = torch.rand(S - len(constants), batch, H, m, generator=self.generator,
+                              dtype=torch.float64, device=self.generator.device)
+            seqs.extend(lo + draw.to(like) * (hi - lo))
+        return torch.stack(seqs)
+
+    def plan_multi_start(self, x: Tensor, warm: Tensor | None = None) -> PlanResult:
+        """Solves from every initial sequence (and ``warm``) in one batched call; keeps the cheapest.
+
+        Args:
+            x: ``(B, n)`` planning states.
+            warm: ``(B, H, m)`` warm starts to try too (e.g. the plans made before a refit), or None.
+
+        Returns:
+            The best plan per system, over ``(B,)``; ``info["start"]`` is its index (0 is ``warm``
+            when given, else the mid action).
+        """
+        U0 = self.initial_sequences(x.shape[0], x)
+        if warm is not None:
+            U0 = torch.cat((warm.to(U0)[None], U0), dim=0)
+        result = self._solve(x.expand(U0.shape[0], *x.shape), U0, self.start_config)
+        return best_of(result)[0]
 
     def _plan(self, obs: Tensor, starts: Tensor) -> tuple[Tensor, dict[str, float]]:
         if self._mpc is None:
             self._mpc = self._new_mpc()
-        if bool(starts.any()):
-            self._mpc.reset(starts)
+        mpc = self._mpc
         x = self.planning_state(obs.to(self.dtype))
-        before = self._mpc.plan
-        u = self._mpc.act(x)
-        plan = self._mpc.plan
+        plan = mpc.plan
+        usable = plan is not None and plan.U.shape[:-2] == x.shape[:-1]
+        cold = not usable or self._stale or bool(starts.any())
+        if cold:
+            warm = None
+            if usable and not bool(starts.all()):
+                assert plan is not None
+                warm = shift(plan.U, mpc.steps_since_plan).clone()
+                # a system whose episode begins has nothing to keep: its slot gets the mid action
+                mid = 0.5 * (self.u_low + self.u_high)
+                warm[starts.to(warm.device)] = mid.to(warm)
+            mpc.restore(self.plan_multi_start(x, warm), 0)
+            self._stale = False
+        before = mpc.plan
+        u = mpc.act(x)
+        plan = mpc.plan
         assert plan is not None
-        info = {"replanned": float(plan is not before)}
-        if plan is not before:
+        replanned = cold or plan is not before
+        info = {"replanned": float(replanned), "multi_start": float(cold)}
+        if replanned:
             info.update(iterations=float(plan.iterations), predicted_return=float(-plan.cost.mean()))
         return u, info
 
     def _planner_state(self) -> dict[str, Any]:
         if self._mpc is None or self._mpc.plan is None:
-            return {"plan": None}
+            return {"plan": None, "stale": self._stale}
         p = self._mpc.plan
-        return {"plan": {"X": p.X, "U": p.U, "K": p.K, "cost": p.cost}, "since": self._mpc.steps_since_plan}
+        return {"plan": {"X": p.X, "U": p.U, "K": p.K, "cost": p.cost}, "since": self._mpc.steps_since_plan,
+                "stale": self._stale}
 
     def _load_planner_state(self, state: dict[str, Any]) -> None:
         self._mpc = None
+        self._stale = bool(state.get("stale", False))
         if state["plan"] is None:
             return
         self._mpc = self._new_mpc()
@@ -120,11 +225,22 @@ class ILQRPolicy(EnsemblePolicy):
 class ILQR(ModelBasedAlgorithm):
     """iLQR-MPC on a learned probabilistic ensemble's mean (``--algo ilqr``).
 
+    On the swing-up, what limits the score after a few hundred steps is the model, not the
+    solver: with the planner settings that fail there (horizon 40, 3 iterations, re-plan every 2
+    steps), iLQR on the exact model returns -529 and, from the hanging state, reaches the learned
+    model's best plan from zeros; the learned model, fitted after 250 random steps and one planned
+    episode, is biased near upright and the eval episode falls back. The tuned settings
+    (``hyperparams/ilqr.yml``) therefore plan from fewer random steps and iterate once per step.
+
     Args:
         env: env id, env or VecEnv (flat Box observations, Box actions).
         horizon: planning horizon H (steps).
         replan_every: re-plan every this many steps; the plan's tube acts in between.
-        max_iterations: iLQR iterations per re-plan (warm-started).
+        max_iterations: iLQR iterations per (warm-started) re-plan.
+        multi_start: initial action sequences of a plan without a warm start (episode start, first
+            decision after a refit), solved in one batch; the cheapest plan is kept (see
+            :class:`ILQRPolicy`).
+        multi_start_iterations: iLQR iterations of such a multi-start solve.
         model: ``"ensemble"`` (the probabilistic ensemble's mean) or ``"gp"`` (a GP per state dim).
         ensemble: :class:`~mbrl_agents.models.ensemble.EnsembleConfig` or a dict of overrides of
             :data:`~mbrl_agents.agents.pets.DEFAULT_ENSEMBLE`.
@@ -139,6 +255,7 @@ class ILQR(ModelBasedAlgorithm):
     policy_class_default = ILQRPolicy
 
     def __init__(self, env: Any, horizon: int = 30, replan_every: int = 1, max_iterations: int = 5,
+                 multi_start: int = 6, multi_start_iterations: int = 3,
                  model: str = "ensemble", ensemble: EnsembleConfig | dict[str, Any] | None = None,
                  gp: dict[str, Any] | None = None,
                  ilqr_config: dict[str, Any] | None = None, learning_starts: int = 200,
@@ -147,6 +264,8 @@ class ILQR(ModelBasedAlgorithm):
                  device: torch.device | str = "auto", seed: int | None = None, policy: Any = None,
                  _init_setup_model: bool = True) -> None:
         policy_kwargs = {"horizon": int(horizon), "replan_every": int(replan_every), "model": model,
+                         "multi_start": int(multi_start),
+                         "multi_start_iterations": int(multi_start_iterations),
                          "gp": dict(gp or {}),
                          "ilqr_config": {"max_iterations": int(max_iterations), **(ilqr_config or {})},
                          "ensemble": ensemble_overrides(ensemble), "reward": dict(reward or {})}
@@ -156,4 +275,4 @@ class ILQR(ModelBasedAlgorithm):
                          _init_setup_model=_init_setup_model)
 
 
-__all__ = ["ILQR", "ILQRPolicy"]
+__all__ = ["ILQR", "ILQRPolicy", "best_of"]
