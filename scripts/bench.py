@@ -1105,10 +1105,10 @@ AGENT_DECISIONS: tuple[dict[str, Any], ...] = (
      "particles": 21, "horizon": 15, "members": 7, "hidden": (200, 200, 200, 200), "mbrl_lib_s": (3.7, 4.2)},
     {"config": "mbrl-lib cut", "agent": "pets", "planner": "cem", "population": 280, "iterations": 5,
      "particles": 7, "horizon": 15, "members": 7, "hidden": (200, 200, 200, 200), "mbrl_lib_s": (0.42, 0.42)},
-    {"config": "ours (iLQR, re-plan every step)", "agent": "ilqr", "horizon": 40, "iterations": 3,
+    {"config": "ours (iLQR, swing-up settings)", "agent": "ilqr", "horizon": 40, "iterations": 1,
      "replan_every": 1, "members": 5, "hidden": (64, 64, 64)},
-    {"config": "ours (iLQR default: tube, re-plan every 2)", "agent": "ilqr", "horizon": 40, "iterations": 3,
-     "replan_every": 2, "members": 5, "hidden": (64, 64, 64)},
+    {"config": "ours (iLQR, horizon 30)", "agent": "ilqr", "horizon": 30, "iterations": 1,
+     "replan_every": 1, "members": 5, "hidden": (64, 64, 64)},
 )
 
 
