@@ -527,10 +527,11 @@ def _peer_pytorch_mppi(opts: Opts, sw: SwingUp) -> list[Row]:
     steps, K = opts.size(EPISODE_STEPS, 10), opts.size(1000, 100)
     version = _version("pytorch-mppi")
     rows: list[Row] = []
+    seeds = range(opts.size(5, 2))
     for lam in (1.0, 0.1):
 
-        def make_theirs(lam: float = lam) -> Act:
-            torch.manual_seed(0)  # pytorch-mppi draws its noise from torch's global generator
+        def make_theirs(lam: float = lam, seed: int = 0) -> Act:
+            torch.manual_seed(seed)  # pytorch-mppi draws its noise from torch's global generator
             ctrl = MPPI(
                 sw.dynamics, sw.cost, 2, torch.tensor([[1.0]], dtype=torch.float64), num_samples=K,
                 horizon=HORIZON, lambda_=lam, u_min=torch.tensor([-U_MAX], dtype=torch.float64),
@@ -539,8 +540,8 @@ def _peer_pytorch_mppi(opts: Opts, sw: SwingUp) -> list[Row]:
             )
             return ctrl.command
 
-        def make_ours(lam: float = lam) -> Act:
-            gen = torch.Generator().manual_seed(0)
+        def make_ours(lam: float = lam, seed: int = 0) -> Act:
+            gen = torch.Generator().manual_seed(seed)
             cfg = MPPIConfig(
                 population=K, iterations=1, noise_sigma=1.0, lambda_=lam, u_min=-U_MAX, u_max=U_MAX
             )
@@ -551,12 +552,18 @@ def _peer_pytorch_mppi(opts: Opts, sw: SwingUp) -> list[Row]:
             return MPC(planner, 1, MPCConfig(horizon=HORIZON), -U_MAX, U_MAX, sw.state_diff).act
 
         common = {"K": K, "T": HORIZON, "noise_sigma": 1.0, "lambda": lam}
-        rows.append({"peer": "pytorch-mppi", "version": version, "planner": "pytorch_mppi.MPPI", **common,
-                     **_episodes(make_theirs, sw, steps, opts.episodes), "status": "ok",
-                     "note": "cost on the state after each step, plus its lambda * U^T Sigma^-1 eps "
-                             "control-cost term; plan shifted before each decision"})
-        rows.append({"peer": "mbrl_agents (ours)", "planner": "mbrl_agents.control.mppi", **common,
-                     **_episodes(make_ours, sw, steps, opts.episodes), "status": "ok"})
+        for peer, name, make in (("pytorch-mppi", "pytorch_mppi.MPPI", make_theirs),
+                                    ("mbrl_agents (ours)", "mbrl_agents.control.mppi", make_ours)):
+            # one episode's return depends on the noise draws: the mean over seeded episodes too
+            per_seed = [_closed_loop(make(seed=s), sw, steps)[1] for s in seeds]
+            row: Row = {"peer": peer, "planner": name, **common,
+                        **_episodes(make, sw, steps, opts.episodes), "seed_returns": per_seed,
+                        "return_mean_seeds": statistics.mean(per_seed), "status": "ok"}
+            if peer == "pytorch-mppi":
+                row.update(version=version, note="cost on the state after each step, plus its lambda * "
+                                                 "U^T Sigma^-1 eps control-cost term; plan shifted before "
+                                                 "each decision")
+            rows.append(row)
     return rows
 
 
@@ -1216,8 +1223,8 @@ REPORT_FIELDS: dict[str, tuple[str, ...]] = {
     "cem_mpc": ("planner", "population", "iterations", "horizon", "median_ms", "p90_ms", "return",
                 "target_median_ms", "meets_target"),
     "ilqr_scaling": ("sweep", "T", "n", "m", "ms_per_iteration", "slope_ms_per_step", "exponent", "r2"),
-    "peers": ("peer", "planner", "K", "lambda", "T", "median_ms", "return", "time_s", "cost",
-              "time_vs_ours", "status"),
+    "peers": ("peer", "planner", "K", "lambda", "T", "median_ms", "return", "return_mean_seeds", "time_s",
+              "cost", "time_vs_ours", "status"),
     "models_ensemble": ("part", "config", "members", "hidden", "transitions", "batch_size", "epochs",
                         "fit_s", "sequential_s", "speedup", "gflops_per_s", "ceiling_speedup", "meets_target",
                         "member_predictions_per_s",
