@@ -47,14 +47,15 @@ def main() -> int:
         agent = CEMOracle(env, seed=seed)
         result[str(seed)] = []
         for k in range(args.evals):
-            returns, _ = evaluate_policy(agent, env, n_eval_episodes=args.episodes, return_episode_rewards=True)
+            returns, _ = evaluate_policy(agent, env, n_eval_episodes=args.episodes,
+                                         return_episode_rewards=True)
             result[str(seed)].append([float(r) for r in returns])  # type: ignore[union-attr]
             print(f"seed {seed} evaluation {k + 1}: {np.round(returns, 1)} mean {np.mean(returns):.1f}",
                   flush=True)
     out = Path(args.out) / f"oracle_same_starts_{args.env.replace('/', '-')}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"env": args.env, "oracle": "cem-oracle", "episodes_per_evaluation": args.episodes,
-                               "returns": result}, indent=2) + "\n")
+    out.write_text(json.dumps({"env": args.env, "oracle": "cem-oracle",
+                               "episodes_per_evaluation": args.episodes, "returns": result}, indent=2) + "\n")
     return 0
 
 
