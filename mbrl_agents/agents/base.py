@@ -85,6 +85,33 @@ def env_functions(env_id: str | None, env_kwargs: dict[str, Any] | None = None
         env.close()
 
 
+def restore_learned(
+    state: dict[str, Any], learned_reward: Any, learned_termination: LearnedTermination | None,
+    obs_dim: int, seed: int,
+) -> LearnedTermination | None:
+    """Loads the saved learned reward (into ``learned_reward``, when both exist) and termination.
+
+    Args:
+        state: an ``extra_state`` dict with ``learned_reward`` / ``learned_termination`` entries
+            (state dicts or None).
+        learned_reward: the policy's learned reward model, or None (the env's reward is known).
+        learned_termination: the policy's current learned termination model, or None.
+        obs_dim: observation size for a termination model rebuilt from the state.
+        seed: its seed.
+
+    Returns:
+        The learned termination model to keep: rebuilt from the state when it holds one, else
+        ``learned_termination`` unchanged.
+    """
+    if state["learned_reward"] is not None and learned_reward is not None:
+        learned_reward.load_state_dict(state["learned_reward"])
+    if state["learned_termination"] is None:
+        return learned_termination
+    restored = LearnedTermination(obs_dim, seed=seed)
+    restored.load_state_dict(state["learned_termination"])
+    return restored
+
+
 def buffer_transitions(buffer: ReplayBuffer, action_space: spaces.Box,
                        dtype: torch.dtype = torch.float64) -> Transitions:
     """The replay buffer's transitions with actions in the env's units (SB3 stores them in [-1, 1])."""
@@ -354,11 +381,8 @@ class PlannerPolicy(BasePolicy):
         self.fitted = bool(state["fitted"])
         if state["model"] is not None:
             self.model.load_state_dict(state["model"])
-        if state["learned_reward"] is not None and self.learned_reward is not None:
-            self.learned_reward.load_state_dict(state["learned_reward"])
-        if state["learned_termination"] is not None:
-            self.learned_termination = LearnedTermination(self.obs_dim, seed=self.seed_value)
-            self.learned_termination.load_state_dict(state["learned_termination"])
+        self.learned_termination = restore_learned(state, self.learned_reward, self.learned_termination,
+                                                   self.obs_dim, self.seed_value)
         self.generator.set_state(state["generator"])
         self._load_planner_state(state["planner"])
 

@@ -52,6 +52,7 @@ from mbrl_agents.agents.base import (
     PlanningError,
     buffer_transitions,
     env_functions,
+    restore_learned,
     safe_load_objects,
     spaces_spec,
 )
@@ -272,11 +273,8 @@ class WorldModel(nn.Module):
         """Restores :meth:`get_extra_state`."""
         if state["ensemble"] is not None:
             self.ensemble.load_state_dict(state["ensemble"])
-        if state["learned_reward"] is not None and self.learned_reward is not None:
-            self.learned_reward.load_state_dict(state["learned_reward"])
-        if state["learned_termination"] is not None:
-            self.learned_termination = LearnedTermination(self.obs_dim, seed=self.seed)
-            self.learned_termination.load_state_dict(state["learned_termination"])
+        self.learned_termination = restore_learned(state, self.learned_reward, self.learned_termination,
+                                                   self.obs_dim, self.seed)
         self.generator.set_state(state["generator"].cpu())
 
 

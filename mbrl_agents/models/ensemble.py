@@ -595,19 +595,6 @@ class GaussianEnsemble:
         eps = torch.randn(mean.shape, generator=generator, device=gdev, dtype=mean.dtype)
         return torch.addcmul(mean, out[..., n:], eps.to(mean.device))
 
-    def _forward_subset(self, z: Tensor, members: Tensor) -> tuple[Tensor, Tensor]:
-        """The network of ``members (E',)`` only, on ``z (E', B, d)``."""
-        net, h = self.net, z
-        last = len(net.weights) - 1
-        for i, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
-            h = torch.baddbmm(b[members], h, w[members])
-            if i < last:
-                h = net.act(h)
-        mu, logvar = h.chunk(2, dim=-1)
-        hi, lo = net.max_logvar[members], net.min_logvar[members]
-        logvar = hi - F.softplus(hi - logvar)
-        return mu, lo + F.softplus(logvar - lo)
-
     # ----------------------------------------------------------------------------- persistence
 
     def state_dict(self) -> dict[str, Any]:
