@@ -1114,6 +1114,8 @@ AGENT_DECISIONS: tuple[dict[str, Any], ...] = (
      "particles": 7, "horizon": 15, "members": 7, "hidden": (200, 200, 200, 200), "mbrl_lib_s": (0.42, 0.42)},
     {"config": "ours (iLQR, swing-up settings)", "agent": "ilqr", "horizon": 40, "iterations": 1,
      "replan_every": 1, "members": 5, "hidden": (64, 64, 64)},
+    {"config": "ours (iLQR, swing-up, real-time iteration)", "agent": "ilqr", "horizon": 40, "iterations": 1,
+     "replan_every": 1, "members": 5, "hidden": (64, 64, 64), "real_time": True},
     {"config": "ours (iLQR, horizon 30)", "agent": "ilqr", "horizon": 30, "iterations": 1,
      "replan_every": 1, "members": 5, "hidden": (64, 64, 64)},
 )
@@ -1151,7 +1153,7 @@ def bench_agents(opts: Opts) -> list[Row]:
                               planner_config={"num_elites": max(2, pop // 10)}, **common)
         else:
             agent = ILQR("mbrl/PendulumSwingUp-v0", max_iterations=cfg["iterations"],
-                         replan_every=cfg["replan_every"], **common)
+                         replan_every=cfg["replan_every"], real_time=cfg.get("real_time", False), **common)
         agent.learn(400)
         agent.fit_model()
         env = gym.make("mbrl/PendulumSwingUp-v0")
@@ -1181,6 +1183,7 @@ def bench_agents(opts: Opts) -> list[Row]:
                 row["mbrl_lib_ms"] = 1e3 * cfg["mbrl_lib_s"][0]
         else:
             row.update(iterations=cfg["iterations"], replan_every=cfg["replan_every"],
+                       real_time=cfg.get("real_time", False),
                        replan_median_ms=statistics.median([t for t, r in zip(times, replans[2:], strict=True)
                                                            if r] or [float("nan")]),
                        target_median_ms=TARGET_MS, meets_target=row["median_ms"] <= TARGET_MS)

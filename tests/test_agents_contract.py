@@ -253,6 +253,7 @@ def test_a_diverging_model_gives_a_clear_error(trained: tuple[str, Any],
 
         monkeypatch.setattr(model, "predict", nan_predict)
         monkeypatch.setattr(model, "predict_mean", lambda x, u: nan_predict(x, u)[0])
+        monkeypatch.setattr(model, "mean_function", lambda *a, **k: (lambda x, u: nan_predict(x, u)[0]))
         monkeypatch.setattr(model, "sample_particles", lambda x, u, g=None: nan_predict(x, u)[0])
         agent.policy.reset_planner()
     with pytest.raises((PlanningError, ValueError), match="non-finite|NaN"):

@@ -41,7 +41,7 @@ def policy_on_true_model(seed: int = 0, **kwargs: Any) -> Any:
     settings = {"horizon": 40, "max_iterations": 1, "multi_start": 6, "multi_start_iterations": 3,
                 **kwargs}
     pol: Any = ILQR(ENV, seed=seed, **settings).policy
-    pol.mean_step = true_step
+    pol.mean_dynamics = lambda like: true_step
     pol.fitted = True
     return pol
 

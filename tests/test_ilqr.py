@@ -113,6 +113,55 @@ def test_pendulum_swing_up_from_hanging(u0: float) -> None:
     assert float(res.cost) <= reference * 1.003
 
 
+def test_real_time_iteration_from_given_nominal_states() -> None:
+    """``X0``: linearise around given states instead of rolling ``U0`` out first.
+
+    With the states of ``U0``'s own rollout it is the plain solve; with stale ones (a shifted,
+    perturbed plan, as in MPC) the result is still a trajectory of the model from ``x0``, and
+    never costs more than the reference: the nominal's feedback law rolled out from ``x0``.
+    """
+    cost, final, x0, T = _swing_up_problem(T=40)
+    cfg = ILQRConfig(u_min=-3.0, u_max=3.0, max_iterations=1)
+    U0 = torch.full((T, 1), 1.0, dtype=F64)
+    X_own = rollout(pendulum_dynamics, x0, U0)
+    plain = ilqr(pendulum_dynamics, cost, x0, U0, cfg, final_cost=final)
+    rti = ilqr(pendulum_dynamics, cost, x0, U0, cfg, final_cost=final, X0=X_own)
+    torch.testing.assert_close(rti.U, plain.U, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(rti.X, plain.X, rtol=1e-10, atol=1e-12)
+    first = float(plain.info["cost_history"][0])
+    assert float(rti.info["cost_history"][0]) == pytest.approx(first, rel=1e-12)
+
+    gen = torch.Generator().manual_seed(0)
+    stale = X_own + 0.3 * torch.randn(X_own.shape, generator=gen, dtype=F64)
+    for iterations in (1, 4):
+        box = ILQRConfig(u_min=-3.0, u_max=3.0, max_iterations=iterations)
+        res = ilqr(pendulum_dynamics, cost, x0, U0, box, final_cost=final, X0=stale)
+        torch.testing.assert_close(res.X[0], x0)
+        torch.testing.assert_close(res.X, rollout(pendulum_dynamics, x0, res.U), rtol=1e-12, atol=1e-12)
+        assert float(res.cost) == pytest.approx(float(trajectory_cost(cost, res.X, res.U, final)), rel=1e-12)
+        history = [float(j) for j in res.info["cost_history"]]
+        assert len(history) == iterations + 1 and all(b <= a for a, b in zip(history, history[1:]))
+        assert float(res.U.abs().max()) <= 3.0
+    assert history[-1] < 0.9 * history[0]  # four iterations improve on the stale plan's tube
+    # no step accepted: the plan is the reference rollout itself (not the stale states)
+    none = ilqr(pendulum_dynamics, cost, x0, U0, ILQRConfig(u_min=-3.0, u_max=3.0, max_iterations=1,
+                                                           min_ratio=1e300), final_cost=final, X0=stale)
+    torch.testing.assert_close(none.X, rollout(pendulum_dynamics, x0, none.U), rtol=1e-12, atol=1e-12)
+    assert float(none.cost) == pytest.approx(float(none.info["cost_history"][0]), rel=1e-12)
+    # batched: each problem's own nominal
+    xb = torch.stack((x0, torch.tensor([2.0, 1.0], dtype=F64)))
+    Ub = U0.expand(2, T, 1)
+    Xb = torch.stack((stale, rollout(pendulum_dynamics, xb[1], U0)))
+    batched = ilqr(pendulum_dynamics, cost, xb, Ub, cfg, final_cost=final, X0=Xb)
+    for i in range(2):
+        single = ilqr(pendulum_dynamics, cost, xb[i], U0, cfg, final_cost=final, X0=Xb[i])
+        torch.testing.assert_close(batched.U[i], single.U, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="X0 must be"):
+        ilqr(pendulum_dynamics, cost, x0, U0, cfg, X0=X_own[:-1])
+    with pytest.raises(ValueError, match="X0 must be finite"):
+        ilqr(pendulum_dynamics, cost, x0, U0, cfg, X0=torch.full_like(X_own, math.nan))
+
+
 def test_box_qp_against_enumerated_active_sets() -> None:
     gen = torch.Generator().manual_seed(3)
     for m in (2, 3):

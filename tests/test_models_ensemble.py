@@ -14,6 +14,7 @@ import torch.nn.functional as F
 
 import mbrl_agents  # noqa: F401  - registers mbrl/ envs
 from envs.pendulum_swingup import observation
+from mbrl_agents.control.derivatives import linearize
 from mbrl_agents.models import DataError, EnsembleConfig, ForwardModel, GaussianEnsemble, Transitions
 
 F64 = torch.float64
@@ -276,6 +277,40 @@ def test_predict_mean_equals_predict(tiny: GaussianEnsemble) -> None:
         torch.testing.assert_close(tiny.predict_mean(x, u), tiny.predict(x, u)[0])
     finally:
         tiny.elites = saved
+
+
+@pytest.mark.parametrize("activation", ["silu", "relu", "tanh", "elu"])
+def test_mean_function_jacobians_match_autograd_of_predict(data: Transitions, activation: str) -> None:
+    """The forward-mode Jacobians of the bound mean equal reverse-mode ones of ``predict``'s mean.
+
+    An angle dim (sin/cos features) and a plain one; float64 network (exact) and float32
+    (the iLQR agent's, to float32 rounding); the model is trained so the Jacobians are not ~I.
+    """
+    cfg = dataclasses.replace(TINY, activation=activation, epochs=20, hidden=(16, 16, 16))
+    model = GaussianEnsemble(2, 1, cfg)
+    model.fit(data.index(torch.arange(600)))
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(3, 4, 2, generator=g, dtype=F64) * torch.tensor([2.0, 4.0], dtype=F64)
+    u = 2.0 * torch.randn(3, 4, 1, generator=g, dtype=F64)
+    xr, ur = x.clone().requires_grad_(True), u.clone().requires_grad_(True)
+    mean = model.predict(xr, ur)[0]
+    rows = [torch.autograd.grad(mean[..., i].sum(), (xr, ur), retain_graph=True) for i in range(2)]
+    A_ref = torch.stack([r[0] for r in rows], dim=-2)  # (3, 4, n, n): row i = d mean_i / dx
+    B_ref = torch.stack([r[1] for r in rows], dim=-2)
+    assert float((A_ref - torch.eye(2, dtype=F64)).abs().max()) > 0.05  # a non-trivial model
+    for net_dtype in (F64, torch.float32):  # predict's network runs in float32: equal to its rounding
+        f = model.mean_function(F64, torch.device("cpu"), net_dtype)
+        torch.testing.assert_close(f(x, u), mean.detach(), rtol=1e-5, atol=1e-5)
+        A, B = f.jacobians(x, u)
+        assert A.dtype == F64 and A.shape == (3, 4, 2, 2) and B.shape == (3, 4, 2, 1)
+        torch.testing.assert_close(A, A_ref, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(B, B_ref, rtol=1e-5, atol=1e-5)
+        # linearize() uses them; in float64 they equal its reverse pass through the plain function
+        lin = linearize(f, x, u)
+        ref = linearize(lambda a, b, f=f: f(a, b), x, u)
+        tol = 1e-12 if net_dtype == F64 else 1e-5
+        torch.testing.assert_close(lin.A, ref.A, rtol=tol, atol=tol)
+        torch.testing.assert_close(lin.B, ref.B, rtol=tol, atol=tol)
 
 
 def test_sample_particles_noise_is_the_members_aleatoric_std(tiny: GaussianEnsemble) -> None:

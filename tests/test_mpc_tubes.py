@@ -187,3 +187,36 @@ def test_reset_with_a_mask_forgets_only_those_plans() -> None:
     torch.testing.assert_close(calls[1][1], torch.ones(3, 1))   # kept: the shifted plan
     mpc.reset()
     assert mpc.plan is None
+
+
+def test_warm_states_hand_the_shifted_plan_states_to_the_planner() -> None:
+    calls: list[torch.Tensor | None] = []
+
+    def planner(x0: torch.Tensor, U0: torch.Tensor, X0: torch.Tensor | None = None) -> PlanResult:
+        calls.append(None if X0 is None else X0.clone())
+        H = U0.shape[-2]
+        X = x0[..., None, :] + torch.arange(H + 1, dtype=x0.dtype)[:, None]  # X_t = x0 + t
+        return PlanResult(X, U0, None, None, torch.zeros(x0.shape[:-1]), 1,
+                          torch.ones(x0.shape[:-1], dtype=torch.bool), {})
+
+    mpc = MPC(planner, 1, MPCConfig(horizon=4, replan_every=2, warm_states=True))
+    x = torch.zeros(2, 1)
+    mpc.act(x)
+    mpc.act(x)
+    mpc.act(x + 10.0)  # re-plan: the states of the first plan, shifted by the two steps taken
+    assert calls[0] is None and len(calls) == 2
+    X0 = calls[1]
+    assert X0 is not None and X0.shape == (2, 5, 1)
+    torch.testing.assert_close(X0[0, :, 0], torch.tensor([2.0, 3.0, 4.0, 4.0, 4.0]))
+    mpc.reset(torch.tensor([True, False]))  # a reset system's states belong to its old episode
+    mpc.act(x)
+    assert calls[2] is None
+    mpc.act(x)
+    mpc.act(x)
+    assert calls[3] is not None
+    # without the setting the planner is called as before, with (x0, U0) only
+    plain: list[int] = []
+    mpc = MPC(lambda x0, U0: plain.append(1) or planner(x0, U0), 1, MPCConfig(horizon=4, replan_every=1))
+    for _ in range(3):
+        mpc.act(x)
+    assert len(plain) == 3

@@ -3,7 +3,9 @@
 Every ``replan_every`` steps, iLQR (box-DDP, warm-started with the shifted previous plan) plans
 on the ensemble's moment-matched mean ``x' = E[f(x, u)]``; in between the action is
 ``clip(U_j + K_j (x - X_j))`` from the plan's feedback gains (:class:`~mbrl_agents.control.mpc.MPC`).
-Planning runs in float64 (the ensemble's networks stay float32; Jacobians come through autograd).
+Planning runs in float64; the ensemble's network runs in float32, the dtype it was trained in,
+with its elite weights bound once per solve, and its Jacobians come from one forward-mode pass
+(:class:`~mbrl_agents.models.ensemble.MeanDynamics`) rather than autograd.
 
 A plan without a warm start -- the first decision of an episode, and the first after every refit
 of the model, whose old plan was made on another model -- is a **multi-start** solve: iLQR runs
@@ -32,7 +34,7 @@ from mbrl_agents.control.mpc import MPC, MPCConfig, shift
 from mbrl_agents.models.data import Transitions
 from mbrl_agents.models.ensemble import EnsembleConfig
 from mbrl_agents.models.gp import GPConfig, GPDynamics
-from mbrl_agents.types import PlanResult
+from mbrl_agents.types import Dynamics, PlanResult
 
 #: The models iLQR can plan on: the probabilistic ensemble's mean, or a GP's posterior mean.
 MODELS = ("ensemble", "gp")
@@ -77,6 +79,10 @@ class ILQRPolicy(EnsemblePolicy):
             is one more. 1 is a single cold start from the mid action.
         multi_start_iterations: iLQR iterations of such a solve (warm re-plans run
             ``max_iterations``).
+        real_time: warm re-plans linearise around the previous plan's states, shifted, instead of
+            re-simulating its actions first (:func:`~mbrl_agents.control.ilqr`'s ``X0``): one
+            model rollout fewer per re-plan, a fifth of the decision time; off by default, as on
+            the swing-up it scored lower (see ``hyperparams/ilqr.yml``).
         model: ``"ensemble"`` (default) or ``"gp"`` (:class:`~mbrl_agents.models.gp.GPDynamics`).
         gp: :class:`~mbrl_agents.models.gp.GPConfig` overrides for ``model="gp"``.
 
@@ -86,7 +92,7 @@ class ILQRPolicy(EnsemblePolicy):
     """
 
     def __init__(self, *args: Any, replan_every: int = 1, ilqr_config: dict[str, Any] | None = None,
-                 multi_start: int = 6, multi_start_iterations: int = 3,
+                 multi_start: int = 6, multi_start_iterations: int = 3, real_time: bool = False,
                  model: str = "ensemble", gp: dict[str, Any] | None = None, **kwargs: Any) -> None:
         if model not in MODELS:
             raise ValueError(f"unknown model {model!r}; valid: {', '.join(MODELS)}")
@@ -107,7 +113,7 @@ class ILQRPolicy(EnsemblePolicy):
                   "max_iterations": 5, "final_gains": self.replan_every > 1, **self.ilqr_overrides}
         self.config = ILQRConfig(**values)
         self.start_config = replace(self.config, max_iterations=int(multi_start_iterations))
-        self.mpc_config = MPCConfig(self.horizon, self.replan_every)
+        self.mpc_config = MPCConfig(self.horizon, self.replan_every, warm_states=bool(real_time))
         self._mpc: MPC | None = None
         self._stale = False  # the plan predates the model's last fit
 
@@ -134,12 +140,20 @@ class ILQRPolicy(EnsemblePolicy):
         return MPC(self._solve, self.act_dim, self.mpc_config, self.u_low.to(self.device),
                    self.u_high.to(self.device), initial_action=mid)
 
-    def mean_step(self, x: Tensor, u: Tensor) -> Tensor:
-        """The model's mean next observation (differentiable)."""
-        return self.model.predict_mean(x, u)
+    def mean_dynamics(self, like: Tensor) -> Dynamics:
+        """The model's mean next observation ``(x, u) -> x'`` (differentiable) for states like ``like``.
 
-    def _solve(self, x0: Tensor, U0: Tensor, config: ILQRConfig | None = None) -> PlanResult:
-        return ilqr(self.with_termination(self.mean_step), self.cost, x0, U0, config or self.config)
+        Made once per solve: the ensemble's has its folded weights bound and runs its network in
+        float32, the dtype it was trained in, adding the predicted change to the float64 state
+        (:meth:`~mbrl_agents.models.ensemble.GaussianEnsemble.mean_function`).
+        """
+        bind = getattr(self.model, "mean_function", None)
+        return self.model.predict_mean if bind is None else bind(like.dtype, like.device, torch.float32)
+
+    def _solve(self, x0: Tensor, U0: Tensor, config: ILQRConfig | None = None,
+               X0: Tensor | None = None) -> PlanResult:
+        dynamics = self.with_termination(self.mean_dynamics(x0))
+        return ilqr(dynamics, self.cost, x0, U0, config or self.config, X0=X0)
 
     def initial_sequences(self, batch: int, like: Tensor) -> Tensor:
         """The ``multi_start`` initial action sequences ``(S, batch, H, m)`` of a cold solve.
@@ -241,6 +255,9 @@ class ILQR(ModelBasedAlgorithm):
             decision after a refit), solved in one batch; the cheapest plan is kept (see
             :class:`ILQRPolicy`).
         multi_start_iterations: iLQR iterations of such a multi-start solve.
+        real_time: warm re-plans linearise around the previous plan's states instead of first
+            re-simulating its actions (real-time iteration: one model rollout fewer per re-plan,
+            about a fifth less time per decision; off by default, see ``hyperparams/ilqr.yml``).
         model: ``"ensemble"`` (the probabilistic ensemble's mean) or ``"gp"`` (a GP per state dim).
         ensemble: :class:`~mbrl_agents.models.ensemble.EnsembleConfig` or a dict of overrides of
             :data:`~mbrl_agents.agents.pets.DEFAULT_ENSEMBLE`.
@@ -255,7 +272,7 @@ class ILQR(ModelBasedAlgorithm):
     policy_class_default = ILQRPolicy
 
     def __init__(self, env: Any, horizon: int = 30, replan_every: int = 1, max_iterations: int = 5,
-                 multi_start: int = 6, multi_start_iterations: int = 3,
+                 multi_start: int = 6, multi_start_iterations: int = 3, real_time: bool = False,
                  model: str = "ensemble", ensemble: EnsembleConfig | dict[str, Any] | None = None,
                  gp: dict[str, Any] | None = None,
                  ilqr_config: dict[str, Any] | None = None, learning_starts: int = 200,
@@ -266,6 +283,7 @@ class ILQR(ModelBasedAlgorithm):
         policy_kwargs = {"horizon": int(horizon), "replan_every": int(replan_every), "model": model,
                          "multi_start": int(multi_start),
                          "multi_start_iterations": int(multi_start_iterations),
+                         "real_time": bool(real_time),
                          "gp": dict(gp or {}),
                          "ilqr_config": {"max_iterations": int(max_iterations), **(ilqr_config or {})},
                          "ensemble": ensemble_overrides(ensemble), "reward": dict(reward or {})}

@@ -14,6 +14,11 @@ evaluate every (batch, time) point at once, never with a Python loop over time. 
 - ``"func"``: ``torch.func`` ``vmap(jacfwd)`` / ``vmap(jacfwd(jacrev))``, exact per point.
 - ``"fd"``: central finite differences in one batched call, for black-box dynamics.
 
+A dynamics object with a method ``jacobians(x (N, n), u (N, m)) -> (A (N, n, n), B (N, n, m))``
+supplies its own derivatives, used by ``"autograd"`` and ``"func"`` (``"fd"`` always
+differences): e.g. the ensemble's mean (:class:`~mbrl_agents.models.ensemble.MeanDynamics`),
+whose forward-mode pass costs less than a reverse pass.
+
 Returned Jacobians: ``A (..., T, n, n) = df/dx``, ``B (..., T, n, m) = df/du``. Cost expansions:
 ``l_x (..., T, n)``, ``l_u (..., T, m)``, ``l_xx (..., T, n, n)``, ``l_uu (..., T, m, m)``,
 ``l_ux (..., T, m, n)``.
@@ -103,6 +108,10 @@ def linearize(
     def f(zz: Tensor) -> Tensor:
         return dynamics(zz[..., :n], zz[..., n:])
 
+    own = getattr(dynamics, "jacobians", None)
+    if own is not None and method in ("autograd", "func"):
+        A, B = own(z[..., :n], z[..., n:])
+        return Linearization(A=A.reshape(*batch, n, n), B=B.reshape(*batch, n, B.shape[-1]))
     if method == "autograd":
         with torch.enable_grad():
             zz = _replicas(z, n)

@@ -33,6 +33,7 @@ improvement below ``tol`` times the cost.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -247,28 +248,31 @@ def _backward(
     K = np.empty((T, *batch, m, n), dtype=dtype)
     k = np.empty((T, *batch, m), dtype=dtype)
     ok = np.ones(batch, dtype=bool)
-    dV1 = np.zeros(batch, dtype=dtype)
-    dV2 = np.zeros(batch, dtype=dtype)
+    Qu_all = np.empty((T, *batch, m), dtype=dtype)
+    Quuk_all = np.empty((T, *batch, m), dtype=dtype)
+    reg1 = reg[..., 0, 0]  # (...): mu, for one action dim
     for t in range(T - 1, -1, -1):
-        Qz = l_z[t] + (FT[t] @ Vx[..., None])[..., 0]
-        Qzz = l_zz[t] + FT[t] @ (Vxx @ F[t])
+        FTt = FT[t]
+        Qz = l_z[t] + (FTt @ Vx[..., None])[..., 0]
+        Qzz = l_zz[t] + FTt @ (Vxx @ F[t])
         Qu, Qux = Qz[..., n:], Qzz[..., n:, :n]
-        Quu_r = Qzz[..., n:, n:] + reg
-        if m == 1:
-            h = Quu_r[..., 0, 0]
+        if m == 1:  # scalar Q_uu: no matrix ops
+            h = Qzz[..., n, n] + reg1
             ok_t = h > 0
-            inv = np.divide(1.0, h, out=np.zeros_like(h), where=ok_t)[..., None]
-            kt = -Qu * inv
-            Kt = -Qux * inv[..., None]
-            if bounded:
-                kc = np.clip(kt, lower[t], upper[t])
+            neg_inv = (ok_t / np.where(ok_t, -h, 1.0))[..., None]  # -1 / h, 0 where not positive
+            kt = Qu * neg_inv
+            Kt = Qux * neg_inv[..., None]
+            if bounded:  # np.minimum/maximum: np.clip's dispatch costs several us per call
+                kc = np.minimum(np.maximum(kt, lower[t]), upper[t])
                 Kt = np.where((kc == kt)[..., None], Kt, 0.0)
                 kt = kc
         elif not bounded:
+            Quu_r = Qzz[..., n:, n:] + reg
             ok_t = _positive_definite(Quu_r)
             sol = -_solve_pd(Quu_r, ok_t, np.concatenate((Qu[..., None], Qux), axis=-1))
             kt, Kt = sol[..., 0], sol[..., 1:]
         else:
+            Quu_r = Qzz[..., n:, n:] + reg
             kt, free, ok_t = _box_qp(Quu_r, Qu, lower[t], upper[t], config.box_qp_iterations)
             Hf = np.where(free[..., :, None] & free[..., None, :], Quu_r, eye_m)
             ok_t = ok_t & _positive_definite(Hf)
@@ -276,15 +280,17 @@ def _backward(
             Kt = np.where(free[..., None], Kt, 0.0)
         # V(dx) = Q(dx, k + K dx): with M = [I; K], V_xx = M^T Q_zz M, V_x = M^T (Q_z + Q_zu k)
         M = np.concatenate((eye_n, Kt), axis=-2)  # (..., n+m, n)
-        MT = np.swapaxes(M, -1, -2)
+        MT = M.swapaxes(-1, -2)
         Qzu_k = (Qzz[..., :, n:] @ kt[..., None])[..., 0]
         Vx = (MT @ (Qz + Qzu_k)[..., None])[..., 0]
         Vxx = MT @ Qzz @ M
-        Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, -1, -2))
-        dV1 += (kt * Qu).sum(-1)
-        dV2 += 0.5 * (kt * Qzu_k[..., n:]).sum(-1)
+        Vxx = 0.5 * (Vxx + Vxx.swapaxes(-1, -2))
+        Qu_all[t], Quuk_all[t] = Qu, Qzu_k[..., n:]  # the expected improvement, summed after the loop
         K[t], k[t] = Kt, kt
         ok &= ok_t
+
+    dV1 = (k * Qu_all).sum(axis=(0, -1))
+    dV2 = 0.5 * (k * Quuk_all).sum(axis=(0, -1))
 
     def back(a: np.ndarray, time_axis: int | None = None) -> Tensor:
         if time_axis is not None:
@@ -299,18 +305,43 @@ def _forward(
     K: Tensor, k: Tensor, alphas: Tensor, lo: Tensor | None, hi: Tensor | None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Rolls out ``u = U + a k + K (x - X)`` for every step size at once: (a, ..., T+1, n) etc."""
-    a = alphas.view(-1, *([1] * U.dim()))  # (A, 1..., 1, 1)
-    x = x0.expand(alphas.shape[0], *X.shape[:-2], X.shape[-1])
-    # per-step views made once: indexing in the loop would cost a tensor op per operand and step
-    feedforward = (U + a * k).unbind(-2)  # T x (A, ..., m)
+    batch, (T, m), n, A = U.shape[:-2], U.shape[-2:], X.shape[-1], alphas.shape[0]
+    P = math.prod(batch)
+    # Rows (problem, step size): each step's feedback is then one batched product per problem,
+    # u_t = (U_t + a k_t - K_t X_t) + x_t K_t^T, with the bracket made for all steps at once and
+    # per-step views made once (indexing in the loop would cost a tensor op per operand and step).
+    Kp = K.reshape(P, T, m, n)
+    fixed = U.reshape(P, 1, T, m) - (Kp @ X.reshape(P, T + 1, n)[:, :-1, :, None])[:, None, ..., 0]
+    offsets = (fixed + alphas.view(1, A, 1, 1) * k.reshape(P, 1, T, m)).unbind(-2)  # T x (P, A, m)
+    gains = Kp.transpose(-1, -2).unbind(1)  # T x (P, n, m)
+    x = x0.reshape(P, 1, n).expand(P, A, n)
     xs, us = [x], []
-    for Xt, Kt, ut in zip(X.unbind(-2), K.unbind(-3), feedforward, strict=False):
-        u = _clip(ut + (Kt @ (x - Xt)[..., None])[..., 0], lo, hi)
+    for KTt, ct in zip(gains, offsets, strict=True):
+        u = _clip(torch.baddbmm(ct, x, KTt), lo, hi)
         x = dynamics(x, u)
         xs.append(x)
         us.append(u)
-    Xn, Un = torch.stack(xs, dim=-2), torch.stack(us, dim=-2)
-    return Xn, Un, trajectory_cost(cost, Xn, Un, final_cost)
+    Xn, Un = torch.stack(xs, dim=-2), torch.stack(us, dim=-2)  # (P, A, T+1, n), (P, A, T, m)
+    Jn = trajectory_cost(cost, Xn, Un, final_cost)  # (P, A)
+    return (Xn.transpose(0, 1).reshape(A, *batch, T + 1, n), Un.transpose(0, 1).reshape(A, *batch, T, m),
+            Jn.transpose(0, 1).reshape(A, *batch))
+
+
+def _checked_cost(
+    cost: StepCost | None, final_cost: FinalCost | None, X: Tensor, U: Tensor, n: int,
+    batch: torch.Size, J: Tensor | None = None,
+) -> Tensor:
+    """The cost ``J (batch)`` of the initial trajectory (computed unless given), validated."""
+    if X.shape[-1] != n:
+        raise ValueError(f"dynamics returned states of size {X.shape[-1]}, expected {n}")
+    if J is None:
+        assert cost is not None
+        J = trajectory_cost(cost, X, U, final_cost)
+    if J.shape != batch:
+        raise ValueError(f"cost must return one value per problem {tuple(batch)}, got {tuple(J.shape)}")
+    if not torch.isfinite(J).all():
+        raise ValueError("the initial trajectory has a non-finite cost (check x0, U0 and the dynamics)")
+    return J
 
 
 def ilqr(
@@ -320,8 +351,22 @@ def ilqr(
     U0: Tensor,
     config: ILQRConfig = ILQRConfig(),
     final_cost: FinalCost | None = None,
+    X0: Tensor | None = None,
 ) -> PlanResult:
     """Minimises ``sum_t cost(x_t, u_t) + final_cost(x_T)`` over ``U`` subject to the dynamics.
+
+    With ``X0`` (real-time iteration, for MPC): the first iteration linearises around the given
+    nominal ``(X0, U0)`` -- typically the previous plan, shifted -- instead of rolling ``U0`` out
+    from ``x0`` first, which saves one sequential rollout per re-plan. ``X0[0]`` is the state the
+    previous plan predicted, not ``x0``: the nominal stays a trajectory of the model (but for its
+    repeated tail), and the new state enters as the deviation ``x0 - X0[0]`` through the feedback
+    gains (the initial-value embedding of real-time iteration schemes). Overwriting ``X0[0]`` with
+    ``x0`` instead would put a defect between the first two states that the backward pass, which
+    assumes a consistent nominal, cannot see; on the swing-up with a learned model that scored
+    lower. The line search also rolls out the step size 0 (the nominal's feedback law
+    ``u = U0 + K (x - X0)`` from ``x0``), a trajectory of the model from ``x0`` that serves as the
+    reference cost; a step is accepted against it exactly as in the other iterations, and the
+    reference is kept when none is.
 
     Args:
         dynamics: batched differentiable ``(..., n), (..., m) -> (..., n)`` (the true model, or a
@@ -331,12 +376,15 @@ def ilqr(
         U0: ``(..., T, m)`` initial action sequences (clipped into the bounds).
         config: solver settings, control bounds among them.
         final_cost: ``(..., n) -> (...)`` cost of ``x_T``, or None.
+        X0: ``(..., T+1, n)`` nominal states to linearise the first iteration around (with
+            ``U0``), or None to roll ``U0`` out from ``x0``.
 
     Returns:
         ``PlanResult`` with ``X (..., T+1, n)``, ``U (..., T, m)``, ``K (..., T, m, n)``,
         ``k (..., T, m)``, ``cost (...)``, ``iterations``, ``converged (...)`` and ``info``:
         ``cost_history`` (list of ``(...)`` costs, one per iteration, starting with the initial
-        one), ``mu (...)`` final regularisation, ``stopped (...)`` problems that hit ``mu_max``.
+        one, with ``X0`` the reference rollout's), ``mu (...)`` final regularisation,
+        ``stopped (...)`` problems that hit ``mu_max``.
 
     Raises:
         ValueError: for mismatched shapes, non-finite inputs, or a non-finite initial cost.
@@ -359,21 +407,24 @@ def ilqr(
     lo, hi = _bounds(config, m, U0)
     batch = x0.shape[:-1]
     U = _clip(U0.detach(), lo, hi)
-    with torch.no_grad():
-        X = rollout(dynamics, x0.detach(), U)
-        if X.shape[-1] != x0.shape[-1]:
-            raise ValueError(f"dynamics returned states of size {X.shape[-1]}, expected {x0.shape[-1]}")
-        J = trajectory_cost(cost, X, U, final_cost)
-    if J.shape != batch:
-        raise ValueError(f"cost must return one value per problem {tuple(batch)}, got {tuple(J.shape)}")
-    if not torch.isfinite(J).all():
-        raise ValueError("the initial trajectory has a non-finite cost (check x0, U0 and the dynamics)")
+    n = x0.shape[-1]
     alphas = torch.tensor(config.alphas, dtype=U.dtype, device=U.device)
+    if X0 is None:
+        with torch.no_grad():
+            X = rollout(dynamics, x0.detach(), U)
+            J = _checked_cost(cost, final_cost, X, U, n, batch)
+    else:
+        if X0.shape != (*batch, U.shape[-2] + 1, n):
+            want = (*batch, U.shape[-2] + 1, n)
+            raise ValueError(f"X0 must be (..., T+1, n) = {want}, got {tuple(X0.shape)}")
+        if not torch.isfinite(X0).all():
+            raise ValueError("X0 must be finite")
+        X = X0.detach().to(x0)
     mu = torch.full(batch, config.mu_init, dtype=U.dtype, device=U.device)
     delta = torch.ones(batch, dtype=U.dtype, device=U.device)
     converged = torch.zeros(batch, dtype=torch.bool, device=U.device)
     stopped = torch.zeros_like(converged)
-    history = [J.clone()]
+    history: list[Tensor] = [] if X0 is not None else [J.clone()]
     bw: _Backward | None = None
     fresh = False  # whether bw belongs to the current (X, U)
     iterations = 0
@@ -382,12 +433,22 @@ def ilqr(
         active = ~(converged | stopped)
         bw = _backward(dynamics, cost, final_cost, X, U, mu, lo, hi, config)
         fresh = True
+        if not history:  # real-time iteration: the reference is the step size 0, rolled out too
+            with torch.no_grad():
+                Xa, Ua, Ja = _forward(dynamics, cost, final_cost, x0.detach(), X, U, bw.K, bw.k,
+                                      torch.cat((alphas, alphas.new_zeros(1))), lo, hi)
+            J = _checked_cost(None, None, Xa[-1], Ua[-1], n, batch, Ja[-1])
+            X, U, Xa, Ua, Ja = Xa[-1], Ua[-1], Xa[:-1], Ua[:-1], Ja[:-1]
+            history.append(J.clone())
+            fresh = False  # the gains belong to X0, no longer the current trajectory
         # expected improvement tiny: already at a (local) optimum
         small = (-(bw.dV1 + bw.dV2) <= config.tol * J.abs().clamp_min(1e-12)) & bw.ok & active
         converged = converged | small
         active = active & ~small
-        with torch.no_grad():
-            Xa, Ua, Ja = _forward(dynamics, cost, final_cost, x0.detach(), X, U, bw.K, bw.k, alphas, lo, hi)
+        if it > 1 or X0 is None:
+            with torch.no_grad():
+                Xa, Ua, Ja = _forward(dynamics, cost, final_cost, x0.detach(), X, U, bw.K, bw.k, alphas,
+                                      lo, hi)
         a = alphas.view(-1, *([1] * len(batch)))
         expected = -(a * bw.dV1 + a**2 * bw.dV2)
         ratio = (J - Ja) / expected.clamp_min(1e-300)

@@ -21,8 +21,9 @@ from mbrl_agents.control.tubes import StateDiff, euclidean_diff
 from mbrl_agents.types import PlanResult
 
 #: ``planner(x0 (..., n), U0 (..., H, m)) -> PlanResult``: a solver with its model, cost and
-#: settings bound, e.g. ``functools.partial(ilqr, dynamics, cost, config=cfg)`` reordered.
-Planner = Callable[[Tensor, Tensor], PlanResult]
+#: settings bound, e.g. ``functools.partial(ilqr, dynamics, cost, config=cfg)`` reordered. With
+#: ``MPCConfig.warm_states`` it is also called as ``planner(x0, U0, X0=X0 (..., H+1, n))``.
+Planner = Callable[..., PlanResult]
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,10 @@ class MPCConfig:
     """Call the planner every this many steps; act through the tube in between."""
     feedback: bool = True
     """Use the plan's feedback gains between re-plans (when it has them)."""
+    warm_states: bool = False
+    """Also hand the planner the previous plan's states, shifted like its actions, as ``X0=``:
+    for solvers that can linearise around them instead of re-simulating the warm start
+    (:func:`~mbrl_agents.control.ilqr`'s real-time iteration). Not after a :meth:`MPC.reset`."""
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.replan_every < 1:
@@ -46,7 +51,10 @@ class MPCConfig:
 
 
 def shift(U: Tensor, steps: int) -> Tensor:
-    """Drops the first ``steps`` actions of ``U (..., H, m)`` and repeats the last to keep length H."""
+    """Drops the first ``steps`` rows of ``U (..., H, m)`` and repeats the last to keep length H.
+
+    Also shifts state trajectories ``X (..., H+1, n)`` (along the same dim -2).
+    """
     if steps <= 0:
         return U
     H = U.shape[-2]
@@ -86,6 +94,7 @@ class MPC:
         self.initial_action = initial_action
         self.plan: PlanResult | None = None
         self._since = 0
+        self._states_valid = False  # whether plan.X may seed the next plan (warm_states)
 
     @property
     def steps_since_plan(self) -> int:
@@ -106,6 +115,7 @@ class MPC:
             return
         if not bool(mask.any()):
             return
+        self._states_valid = False  # the reset systems' states belong to their old episodes
         U = self.plan.U.clone()
         # a constant initial action is unchanged by the shift at the next (forced) re-plan
         U[mask.to(U.device)] = torch.as_tensor(self.initial_action, dtype=U.dtype, device=U.device)
@@ -115,6 +125,7 @@ class MPC:
     def restore(self, plan: PlanResult | None, steps_since_plan: int) -> None:
         """Sets the warm start and its age (e.g. from a saved agent)."""
         self.plan, self._since = plan, int(steps_since_plan)
+        self._states_valid = plan is not None
 
     def _initial(self, x: Tensor) -> Tensor:
         u = torch.as_tensor(self.initial_action, dtype=x.dtype, device=x.device)
@@ -127,10 +138,14 @@ class MPC:
         due = self.plan is None or self._since >= self.config.replan_every
         if due:
             U0 = self._initial(x) if self.plan is None else shift(self.plan.U, self._since)
+            X0 = None
             if U0.shape[:-2] != x.shape[:-1]:  # the batch changed (e.g. another number of envs)
                 U0 = self._initial(x)
-            self.plan = self.planner(x, U0)
+            elif self.config.warm_states and self._states_valid and self.plan is not None:
+                X0 = shift(self.plan.X, self._since)
+            self.plan = self.planner(x, U0) if X0 is None else self.planner(x, U0, X0=X0)
             self._since = 0
+            self._states_valid = True
         assert self.plan is not None
         j = self._since
         u = self.plan.U[..., j, :]

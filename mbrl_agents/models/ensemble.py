@@ -160,6 +160,100 @@ class _Folded(NamedTuple):
     """Member layout: ``(n,)`` ``sqrt(var_scale) out_std``: state std per ``exp(logvar / 2)``."""
 
 
+def _activation_and_slope(name: str, a: Tensor) -> tuple[Tensor, Tensor]:
+    """``act(a)`` and its derivative ``act'(a)`` (elementwise, same shape) for the ensemble's activations."""
+    if name == "silu":
+        sig = torch.sigmoid(a)
+        h = a * sig
+        return h, sig + h * (1.0 - sig)  # d/da a sigma(a) = sigma + a sigma (1 - sigma)
+    if name == "relu":
+        return F.relu(a), (a > 0).to(a.dtype)
+    if name == "tanh":
+        h = torch.tanh(a)
+        return h, 1.0 - h * h
+    if name == "elu":
+        h = F.elu(a)
+        return h, torch.where(a > 0, torch.ones_like(a), h + 1.0)
+    raise ValueError(f"unknown activation {name!r}; valid: {', '.join(_ACTIVATIONS)}")
+
+
+class MeanDynamics:
+    """The elite mixture's mean ``x' = E[f(x, u)]`` with fixed (folded) weights, and its Jacobians.
+
+    Made by :meth:`GaussianEnsemble.mean_function`. Calling it is :meth:`GaussianEnsemble.predict_mean`;
+    :meth:`jacobians` is what :func:`~mbrl_agents.control.derivatives.linearize` uses for it.
+
+    Args:
+        folded: the mixture layout of :meth:`GaussianEnsemble._folded`.
+        transform: the model's feature map (angle dims as sin/cos).
+        activation: the hidden layers' activation name.
+        network_dtype: the weights' dtype (inputs are cast to it, the change back by promotion).
+    """
+
+    def __init__(self, folded: _Folded, transform: IOTransform, activation: str,
+                 network_dtype: torch.dtype) -> None:
+        assert folded.offset is not None
+        self.hidden = list(zip(folded.weights[:-1], folded.biases, strict=True))
+        self.last, self.offset = folded.weights[-1], folded.offset
+        self.members = folded.weights[0].shape[0]
+        self.transform, self.activation = transform, activation
+        self.act = _ACTIVATIONS[activation]
+        self.network_dtype = network_dtype
+        self.n, self.m = transform.n, transform.m
+
+    def __call__(self, x: Tensor, u: Tensor) -> Tensor:
+        """Mean next state ``(..., n)`` of ``x (..., n)``, ``u (..., m)``; differentiable."""
+        z = self.transform.features(x, u)
+        batch = z.shape[:-1]
+        if z.dtype != self.network_dtype:
+            z = z.to(self.network_dtype)
+        h = z.reshape(1, -1, z.shape[-1]).expand(self.members, -1, -1)
+        for w, b in self.hidden:
+            h = self.act(torch.baddbmm(b, h, w))
+        # a float32 change added to float64 states promotes to float64: no cast op needed
+        return x + (torch.bmm(h, self.last).sum(0) + self.offset).reshape(*batch, self.n)
+
+    def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """``A = dx'/dx (..., n, n)`` and ``B = dx'/du (..., n, m)`` in ``x``'s dtype.
+
+        Forward mode through the network, all points and members in batched products: the
+        derivative of every hidden layer with respect to the ``d`` input features is carried as
+        ``(E, R, d, width)`` (``R`` points), each layer multiplying it by its weights and by the
+        activation's slope. Cheaper than a reverse pass per output at these sizes (no graph).
+        ``x`` and ``u`` must have equal batch shapes.
+        """
+        t, n, E = self.transform, self.n, self.members
+        with torch.no_grad():
+            z = t.features(x, u)
+            batch, d = z.shape[:-1], z.shape[-1]
+            zf = z.reshape(-1, d).to(self.network_dtype)
+            R = zf.shape[0]
+            h = zf.expand(E, R, d)
+            D: Tensor | None = None  # (E, R, d, width): d(hidden) / d(features)
+            for w, b in self.hidden:
+                h, slope = _activation_and_slope(self.activation, torch.baddbmm(b, h, w))
+                if D is None:  # first layer: d a / d z = W
+                    D = w[:, None, :, :] * slope[:, :, None, :]
+                else:
+                    D = torch.bmm(D.reshape(E, R * d, -1), w).reshape(E, R, d, -1) * slope[:, :, None, :]
+            assert D is not None
+            G = torch.bmm(D.reshape(E, R * d, -1), self.last).reshape(E, R, d, n).sum(0)  # (R, d, n)
+            G = G.transpose(-1, -2).to(x.dtype)  # (R, n, d): d(change) / d(features)
+            eye = torch.eye(n, dtype=x.dtype, device=x.device)
+            if not t.angle_dims:  # features = (x, u)
+                A = eye + G[..., :n]
+            else:  # features = (x_plain, sin x_angle, cos x_angle, u)
+                xa = x.reshape(-1, n)[:, list(t.angle_dims)]  # (R, k)
+                k = len(t.angle_dims)
+                p = len(t.plain_dims)
+                A = eye.expand(R, n, n).clone()
+                A[..., list(t.plain_dims)] += G[..., :p]
+                A[..., list(t.angle_dims)] += (G[..., p:p + k] * torch.cos(xa)[:, None, :]
+                                               - G[..., p + k:p + 2 * k] * torch.sin(xa)[:, None, :])
+            B = G[..., d - self.m:]
+        return A.reshape(*batch, n, n), B.reshape(*batch, n, self.m)
+
+
 class GaussianEnsemble:
     """PETS' probabilistic ensemble as a :class:`~mbrl_agents.models.base.ForwardModel`.
 
@@ -409,15 +503,29 @@ class GaussianEnsemble:
         heads, no dtype round trips. Differentiable w.r.t. ``x`` and ``u`` (not w.r.t. the
         network's weights: train through :meth:`fit`).
         """
+        return self.mean_function(x.dtype, x.device)(x, u)
+
+    def mean_function(self, dtype: torch.dtype, device: torch.device,
+                      network_dtype: torch.dtype | None = None) -> MeanDynamics:
+        """:meth:`predict_mean` with the current weights bound once, for states in ``dtype`` on ``device``.
+
+        For a solver that calls the mean many times on unchanged weights (one iLQR solve): it
+        skips :meth:`predict_mean`'s per-call check that the cached folded weights are current,
+        and its :meth:`MeanDynamics.jacobians` gives ``df/dx``, ``df/du`` in one forward-mode pass.
+        The function keeps the weights of the moment it was made (a refit does not reach it).
+
+        Args:
+            dtype: the states' and actions' dtype (and the result's).
+            device: their device.
+            network_dtype: run the network in this dtype (default ``dtype``): e.g. float32, the
+                dtype it was trained in, for float64 states. Only the predicted change
+                ``x' - x`` is computed in it; it is added to ``x`` in ``dtype``. On a CPU,
+                float32 halves the time of the network's matrix products and activations.
+        """
         self._check_fitted()
-        f = self._folded(x.dtype, x.device, mixture=True)
-        assert f.offset is not None
-        z = self.transform.features(x, u)
-        batch = z.shape[:-1]
-        h = z.reshape(1, -1, z.shape[-1]).expand(f.weights[0].shape[0], -1, -1)
-        for w, b in zip(f.weights[:-1], f.biases, strict=True):
-            h = self.net.act(torch.bmm(h, w) + b)  # faster than baddbmm at planning sizes
-        return x + (torch.bmm(h, f.weights[-1]).sum(0) + f.offset).reshape(*batch, self.n)
+        net_dtype = dtype if network_dtype is None else network_dtype
+        return MeanDynamics(self._folded(net_dtype, device, mixture=True), self.transform,
+                            self.config.activation, net_dtype)
 
     def _folded(self, dtype: torch.dtype, device: torch.device, mixture: bool) -> _Folded:
         """The elites' weights with the normalisation folded in, in ``dtype`` on ``device`` (cached).
