@@ -362,8 +362,9 @@ def ilqr(
     repeated tail), and the new state enters as the deviation ``x0 - X0[0]`` through the feedback
     gains (the initial-value embedding of real-time iteration schemes). Overwriting ``X0[0]`` with
     ``x0`` instead would put a defect between the first two states that the backward pass, which
-    assumes a consistent nominal, cannot see; on the swing-up with a learned model that scored
-    lower. The line search also rolls out the step size 0 (the nominal's feedback law
+    assumes a consistent nominal, cannot see (with fixed learned swing-up models that version's
+    closed-loop returns were lower: -746 against -734, -1234 against -1185). The line search
+    also rolls out the step size 0 (the nominal's feedback law
     ``u = U0 + K (x - X0)`` from ``x0``), a trajectory of the model from ``x0`` that serves as the
     reference cost; a step is accepted against it exactly as in the other iterations, and the
     reference is kept when none is.

@@ -36,7 +36,9 @@ mbrl/PendulumSwingUp-v0:
   # of 8.2 ms per decision) returned -598.3, -530.9, -652.9: seed 2 just below the 0.9 score, so
   # it stays off (a first version that overwrote the nominal's first state with the observation:
   # -596.8, -529.8, -655.6). On the exact model both give the same returns (the predicted states
-  # are the real ones there); with a learned model the shifted plan carries its one-step errors.
+  # are the real ones there); with a learned model the shifted plan carries its one-step errors:
+  # evaluated with the models of seeds 0 and 2 after 450 steps (4 episodes each), the default
+  # returned -1057 (one episode in four swung up: -539) and -732, real-time iteration -1185 and -734.
   horizon: 40
   max_iterations: 1
   replan_every: 1

@@ -220,8 +220,13 @@ class MeanDynamics:
         derivative of every hidden layer with respect to the ``d`` input features is carried as
         ``(E, R, d, width)`` (``R`` points), each layer multiplying it by its weights and by the
         activation's slope. Cheaper than a reverse pass per output at these sizes (no graph).
-        ``x`` and ``u`` must have equal batch shapes.
+
+        Raises:
+            ValueError: unless ``x`` and ``u`` have equal batch shapes.
         """
+        if x.shape[:-1] != u.shape[:-1]:
+            raise ValueError(f"jacobians needs x and u with equal batch shapes, got {tuple(x.shape)} and "
+                             f"{tuple(u.shape)}")
         t, n, E = self.transform, self.n, self.members
         with torch.no_grad():
             z = t.features(x, u)
