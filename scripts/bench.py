@@ -700,6 +700,48 @@ def _pendulum_transitions(steps: int, seed: int, episode_len: int = 100) -> Any:
     return Transitions(obs, act, nxt, torch.zeros(N, dtype=torch.float64), torch.zeros(N, dtype=torch.bool))
 
 
+def _step_floor_ms(members: int, widths: Sequence[int], batch: int, repeats: int) -> tuple[float, float]:
+    """Median ms of one training step's matrix products and of its (fused) Adam update.
+
+    The products are the ones of :meth:`GaussianEnsemble.fit` for ``members`` stacked MLPs of
+    these layer widths on ``batch`` rows each: per layer the forward ``baddbmm``, and the backward
+    products for the input (not for the first layer) and the weight gradients. Adam: one
+    ``step`` over parameters of the ensemble's shapes, with weight decay on the weights as in the
+    fit. Neither depends on the data.
+    """
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    layers = []
+    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:], strict=False)):
+        h, w = torch.randn(members, batch, a, generator=g), torch.randn(members, a, b, generator=g)
+        bias, grad = torch.randn(members, 1, b, generator=g), torch.randn(members, batch, b, generator=g)
+        layers.append((i, h, w, bias, grad))
+
+    def products() -> None:
+        for i, h, w, b, grad in layers:
+            torch.baddbmm(b, h, w)
+            torch.bmm(h.transpose(1, 2), grad)  # dW
+            if i > 0:
+                torch.bmm(grad, w.transpose(1, 2))  # dh
+
+    weights = [torch.nn.Parameter(w.clone()) for _, _, w, _, _ in layers]
+    others = [torch.nn.Parameter(b.clone()) for _, _, _, b, _ in layers]
+    others += [torch.nn.Parameter(torch.zeros(members, 1, widths[-1] // 2)) for _ in range(2)]
+    for prm in weights + others:
+        prm.grad = torch.randn_like(prm)
+    groups = [{"params": weights, "weight_decay": 1e-5}, {"params": others, "weight_decay": 0.0}]
+    opt = torch.optim.Adam(groups, lr=1e-3, fused=True)
+
+    def per_call(fn: Callable[[], Any], calls: int = 20) -> float:
+        def block() -> None:
+            for _ in range(calls):
+                fn()
+        return 1e3 * _median_time(block, repeats) / calls
+
+    return per_call(products), per_call(opt.step)
+
+
 def bench_models_ensemble(opts: Opts) -> list[Row]:
     """The probabilistic ensemble: batched fit and prediction, accuracy on the pendulum.
 
@@ -707,7 +749,11 @@ def bench_models_ensemble(opts: Opts) -> list[Row]:
     so every epoch runs), in one batched ``fit``, vs the same 5 networks (seeds 0..4) fitted one
     after another as single-member ensembles; target speedup >= 3. Both at batch size 256 (our
     default) and 32 (PETS', 10 epochs); each row states the matmul GFLOP/s reached and the ceiling: the
-    speed-up a batched fit running at the measured single-core matmul peak would have. Predict:
+    speed-up a batched fit running at the measured single-core matmul peak would have. A
+    ``fit_step`` row per batch size bounds the speed-up from measurements (``_step_floor_ms``):
+    one batched step costs at least its matrix products, its Adam update and the fixed per-step
+    cost that a single member's step pays too (its time minus its own products and update), so
+    the speed-up is at most ``E t_single / (products + adam + fixed)``. Predict:
     member-predictions per second of ``predict_members`` on a ``(500, 20)`` batch (E x 10,000
     per call). Accuracy (the tests' small config: E=3, 64 x 64, 2,000 transitions, 60 epochs):
     held-out one-step RMSE over each dim's std and z-score variance (from the fit metrics), and
@@ -755,6 +801,18 @@ def bench_models_ensemble(opts: Opts) -> list[Row]:
                      # the speed-up if the batched fit ran at the measured matmul peak
                      "ceiling_speedup": seq_s / (flops / (peak * 1e9)),
                      "target_speedup": 3.0, "meets_target": speedup >= 3.0})
+        # A measured bound on the speed-up: a batched step costs at least its products and its
+        # Adam update plus the fixed per-step cost (Python, autograd, small ops), which a single
+        # member's step also pays: that is at least its time minus its own products and update.
+        steps = metrics["epochs"] * math.ceil(metrics["n_train"] / batch_size)
+        t_batched, t_single = 1e3 * fit_s / steps, 1e3 * seq_s / E / steps
+        g_e, a_e = _step_floor_ms(E, widths, batch_size, max(opts.repeats, 5))
+        g_1, a_1 = _step_floor_ms(1, widths, batch_size, max(opts.repeats, 5))
+        fixed = max(t_single - g_1 - a_1, 0.0)
+        rows.append({"part": "fit_step", "members": E, "batch_size": batch_size, "step_ms": t_batched,
+                     "single_step_ms": t_single, "products_ms": g_e, "single_products_ms": g_1,
+                     "adam_ms": a_e, "single_adam_ms": a_1, "single_fixed_ms": fixed,
+                     "speedup_bound": E * t_single / (g_e + a_e + fixed)})
 
     g = torch.Generator().manual_seed(1)
     xb = torch.stack((torch.rand(500, 20, generator=g, dtype=torch.float64) * 2 * math.pi - math.pi,
