@@ -10,12 +10,14 @@ import math
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from torch import Tensor
 
 from envs.pendulum_swingup import dynamics as pendulum_dynamics
+import mbrl_agents  # noqa: F401  - registers mbrl/ envs
 from mbrl_agents.agents import ILQR
 from mbrl_agents.agents.ilqr_mpc import best_of
 from mbrl_agents.control import ilqr
@@ -157,3 +159,41 @@ def test_multi_start_settings_are_validated() -> None:
         ILQR(ENV, multi_start=0)
     with pytest.raises(ValueError, match="multi_start"):
         ILQR(ENV, multi_start_iterations=0)
+
+
+def _closed_loop_return(pol: Any, steps: int) -> tuple[float, list[float]]:
+    env = gym.make(ENV)
+    o, _ = env.reset(seed=0)
+    total, actions, start = 0.0, [], np.array([True])
+    for _ in range(steps):
+        a, _ = pol.predict(o, episode_start=start)
+        start = np.array([False])
+        o, r, *_ = env.step(a)
+        total += float(r)
+        actions.append(float(a[0]))
+    return total, actions
+
+
+def test_real_time_iteration_controls_like_the_full_re_simulation_on_the_exact_model() -> None:
+    """On the exact model the previous plan's states are the real ones: the two schemes agree.
+
+    They differ only at the shifted plan's repeated tail, so the swing-up's return agrees to a
+    fraction of a percent; the real-time one plans without the initial rollout (fewer model calls).
+    """
+    full_pol = policy_on_true_model(real_time=False)
+    rti_pol = policy_on_true_model(real_time=True)
+    calls = {"full": 0, "rti": 0}
+
+    def counting(name: str) -> Any:
+        def step(x: Tensor, u: Tensor) -> Tensor:
+            calls[name] += 1
+            return true_step(x, u)
+        return lambda like: step
+
+    full_pol.mean_dynamics, rti_pol.mean_dynamics = counting("full"), counting("rti")
+    full, a_full = _closed_loop_return(full_pol, 80)
+    rti, a_rti = _closed_loop_return(rti_pol, 80)
+    assert full > -600.0  # swung up and held (hanging still would cost pi^2 ~ 9.9 per step: -790)
+    assert rti == pytest.approx(full, rel=5e-3)
+    assert max(abs(x - y) for x, y in zip(a_full, a_rti, strict=True)) < 0.5
+    assert calls["rti"] < 0.6 * calls["full"]
