@@ -16,8 +16,8 @@ import pytest
 import torch
 from torch import Tensor
 
-from envs.pendulum_swingup import dynamics as pendulum_dynamics
 import mbrl_agents  # noqa: F401  - registers mbrl/ envs
+from envs.pendulum_swingup import dynamics as pendulum_dynamics
 from mbrl_agents.agents import ILQR
 from mbrl_agents.agents.ilqr_mpc import best_of
 from mbrl_agents.control import ilqr
