@@ -81,8 +81,8 @@ class ILQRPolicy(EnsemblePolicy):
             ``max_iterations``).
         real_time: warm re-plans linearise around the previous plan's states, shifted, instead of
             re-simulating its actions first (:func:`~mbrl_agents.control.ilqr`'s ``X0``): one
-            model rollout fewer per re-plan, a fifth of the decision time; off by default, as on
-            the swing-up it scored lower (see ``hyperparams/ilqr.yml``).
+            model rollout fewer per re-plan, about a quarter less time per decision; off by
+            default, as on the swing-up it scored lower (see ``hyperparams/ilqr.yml``).
         model: ``"ensemble"`` (default) or ``"gp"`` (:class:`~mbrl_agents.models.gp.GPDynamics`).
         gp: :class:`~mbrl_agents.models.gp.GPConfig` overrides for ``model="gp"``.
 
@@ -257,7 +257,7 @@ class ILQR(ModelBasedAlgorithm):
         multi_start_iterations: iLQR iterations of such a multi-start solve.
         real_time: warm re-plans linearise around the previous plan's states instead of first
             re-simulating its actions (real-time iteration: one model rollout fewer per re-plan,
-            about a fifth less time per decision; off by default, see ``hyperparams/ilqr.yml``).
+            about a quarter less time per decision; off by default, see ``hyperparams/ilqr.yml``).
         model: ``"ensemble"`` (the probabilistic ensemble's mean) or ``"gp"`` (a GP per state dim).
         ensemble: :class:`~mbrl_agents.models.ensemble.EnsembleConfig` or a dict of overrides of
             :data:`~mbrl_agents.agents.pets.DEFAULT_ENSEMBLE`.

@@ -32,8 +32,8 @@ mbrl/PendulumSwingUp-v0:
   # from -1014 to -667: a small gain; the data schedule is what made the difference.
   # Re-measured after the planner's speed-ups (float32 network inside the float64 plan, forward-
   # mode Jacobians): -531.2, -529.5, -547.8 at 600 steps (seeds 0-2; results/mbrl). Real-time iteration
-  # (real_time: true: linearise around the previous plan, shifted, skipping one rollout, about 1.6
-  # of 8.2 ms per decision) returned -598.3, -530.9, -652.9: seed 2 just below the 0.9 score, so
+  # (real_time: true: linearise around the previous plan, shifted, skipping one rollout, 6.2 against
+  # 8.2 ms per decision) returned -598.3, -530.9, -652.9: seed 2 just below the 0.9 score, so
   # it stays off (a first version that overwrote the nominal's first state with the observation:
   # -596.8, -529.8, -655.6). On the exact model both give the same returns (the predicted states
   # are the real ones there); with a learned model the shifted plan carries its one-step errors:
