@@ -114,6 +114,7 @@ class ILQRPolicy(EnsemblePolicy):
         self.config = ILQRConfig(**values)
         self.start_config = replace(self.config, max_iterations=int(multi_start_iterations))
         self.mpc_config = MPCConfig(self.horizon, self.replan_every, warm_states=bool(real_time))
+        self.mid = (0.5 * (self.u_low + self.u_high)).to(self.device)  # (m,) centre of the action box
         self._mpc: MPC | None = None
         self._stale = False  # the plan predates the model's last fit
 
@@ -136,9 +137,8 @@ class ILQRPolicy(EnsemblePolicy):
         return super()._fit_model(data)
 
     def _new_mpc(self) -> MPC:
-        mid = (0.5 * (self.u_low + self.u_high)).to(self.device)
         return MPC(self._solve, self.act_dim, self.mpc_config, self.u_low.to(self.device),
-                   self.u_high.to(self.device), initial_action=mid)
+                   self.u_high.to(self.device), initial_action=self.mid)
 
     def mean_dynamics(self, like: Tensor) -> Dynamics:
         """The model's mean next observation ``(x, u) -> x'`` (differentiable) for states like ``like``.
@@ -164,7 +164,7 @@ class ILQRPolicy(EnsemblePolicy):
         """
         H, m, S = self.horizon, self.act_dim, self.multi_start
         lo, hi = self.u_low.to(like), self.u_high.to(like)
-        constants = [0.5 * (lo + hi), lo, hi][:S]
+        constants = [self.mid.to(like), lo, hi][:S]
         seqs = [c.expand(batch, H, m) for c in constants]
         if S > len(constants):
             draw = torch.rand(S - len(constants), batch, H, m, generator=self.generator,
@@ -203,8 +203,7 @@ class ILQRPolicy(EnsemblePolicy):
                 assert plan is not None
                 warm = shift(plan.U, mpc.steps_since_plan).clone()
                 # a system whose episode begins has nothing to keep: its slot gets the mid action
-                mid = 0.5 * (self.u_low + self.u_high)
-                warm[starts.to(warm.device)] = mid.to(warm)
+                warm[starts.to(warm.device)] = self.mid.to(warm)
             mpc.restore(self.plan_multi_start(x, warm), 0)
             self._stale = False
         before = mpc.plan
