@@ -1,4 +1,4 @@
-"""Shared vocabulary of mbrl_agents: callables and result types, no logic.
+"""Shared vocabulary of mbrl_agents: callables and result types, no logic (beyond ``x - X``).
 
 Notation used across ``control/`` and ``models/``:
 ``x (..., n)`` state, ``u (..., m)`` action, ``X (..., T+1, n)`` state trajectory,
@@ -49,3 +49,12 @@ class PlanResult(NamedTuple):
     info: dict[str, Any]
     """Solver-specific diagnostics (cost history, regularisation, ...)."""
 
+
+
+#: ``state_diff(x (..., n), X (..., n)) -> (..., n)``: the difference x - X, e.g. with angles wrapped.
+StateDiff = Callable[[Tensor, Tensor], Tensor]
+
+
+def euclidean_diff(x: Tensor, X: Tensor) -> Tensor:
+    """The plain difference ``x - X``: the default :data:`StateDiff`."""
+    return x - X

@@ -141,14 +141,14 @@ def test_save_load_keeps_the_pending_multi_start_and_its_random_draws(tmp_path: 
     agent = ILQR(ENV, seed=0, horizon=8, max_iterations=1, multi_start=5, multi_start_iterations=2,
                  ensemble={"members": 2, "hidden": (16, 16), "epochs": 3}, learning_starts=30, refit_every=20)
     agent.learn(60)  # the last refit at 60 steps leaves a stale plan: the next decision is a multi-start
-    assert agent.policy._stale
+    assert agent.policy.stale
     env = agent.get_env()
     assert env is not None
     o = env.reset()
     agent.save(tmp_path / "ilqr")
     expected = [agent.predict(o)[0] for _ in range(3)]
     loaded = ILQR.load(tmp_path / "ilqr", env=ENV)
-    assert loaded.policy.multi_start == 5 and loaded.policy._stale
+    assert loaded.policy.multi_start == 5 and loaded.policy.stale
     got = [loaded.predict(o)[0] for _ in range(3)]
     for e, g in zip(expected, got, strict=True):
         np.testing.assert_array_equal(e, g)

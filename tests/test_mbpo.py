@@ -4,7 +4,6 @@ seeding, the learned-reward path and SB3 compatibility -- all on small budgets."
 from __future__ import annotations
 
 import base64
-import io
 import json
 import math
 import zipfile
@@ -22,10 +21,8 @@ from stable_baselines3.common.monitor import Monitor
 
 import mbrl_agents  # noqa: F401  - registers the mbrl/ envs
 from mbrl_agents.agents import MBPO, PlanningError
-from mbrl_agents.agents.mbpo import MixedReplayBuffer, WorldModel
+from mbrl_agents.agents.mbpo import MixedReplayBuffer
 from mbrl_agents.algos import default_hyperparams, get_algo, resolve_hyperparams
-from mbrl_agents.models.data import Transitions
-from mbrl_agents.models.ensemble import EnsembleConfig
 
 #: A tiny MBPO: enough for every part of the loop to run a few times.
 TINY: dict[str, Any] = {
@@ -100,8 +97,8 @@ def test_save_load_same_actions_and_same_model(trained: MBPO, tmp_path: Path) ->
     np.testing.assert_array_equal(a0, a1)
     x = torch.as_tensor(OBS, dtype=torch.float64)
     u = torch.linspace(-2, 2, 4, dtype=torch.float64)[:, None]
-    m0, v0 = trained.world_model.ensemble.predict(x, u)
-    m1, v1 = loaded.world_model.ensemble.predict(x, u)
+    m0, v0 = trained.world_model.model.predict(x, u)
+    m1, v1 = loaded.world_model.model.predict(x, u)
     torch.testing.assert_close(m0, m1, rtol=0, atol=0)
     torch.testing.assert_close(v0, v1, rtol=0, atol=0)
     assert loaded.rollouts_per_step == 20 and loaded.real_ratio == 0.25
@@ -203,31 +200,6 @@ def test_learned_reward_on_env_without_known_reward() -> None:
     np.testing.assert_allclose(rewards[n - 20:], predicted, rtol=1e-5, atol=1e-6)
 
 
-def test_world_model_learns_reward_and_termination_and_round_trips() -> None:
-    g = torch.Generator().manual_seed(0)
-    obs = torch.rand(300, 2, generator=g, dtype=torch.float64) * 2 - 1
-    act = torch.rand(300, 1, generator=g, dtype=torch.float64) * 2 - 1
-    nxt = obs + 0.1 * act
-    data = Transitions(obs, act, nxt, -(obs**2).sum(-1), nxt[:, 0] > 0.5)
-    cfg = EnsembleConfig(members=2, hidden=(16,), epochs=5, device="cpu")
-    wm = WorldModel(2, 1, cfg, env_id=None, reward={"hidden": [16], "epochs": 30}, seed=1)
-    assert wm.known_reward is None and wm.known_termination is None
-    metrics = wm.fit(data)
-    assert {"holdout_nll", "reward_holdout_rmse", "termination_accuracy"} <= set(metrics)
-    assert metrics["termination_accuracy"] > 0.9
-    _, rew, done = wm.step(obs[:50], act[:50])
-    assert rew.shape == (50,) and done.dtype == torch.bool
-    copy = WorldModel(2, 1, cfg, env_id=None, reward={"hidden": [16], "epochs": 30}, seed=1)
-    buf = io.BytesIO()
-    torch.save(wm.state_dict(), buf)
-    buf.seek(0)
-    copy.load_state_dict(torch.load(buf, weights_only=True))
-    assert copy.learned_termination is not None and copy.learned_reward is not None
-    assert bool((copy.learned_termination(nxt) == wm.learned_termination(nxt)).all())  # type: ignore[misc]
-    torch.testing.assert_close(copy.learned_reward(obs, act), wm.learned_reward(obs, act))  # type: ignore[misc]
-    torch.testing.assert_close(copy.ensemble.predict(obs, act)[0], wm.ensemble.predict(obs, act)[0])
-
-
 def test_evaluate_policy_works(trained: MBPO) -> None:
     env = Monitor(gym.make("Pendulum-v1"))
     mean, _ = evaluate_policy(trained, env, n_eval_episodes=2, deterministic=True)
@@ -236,7 +208,7 @@ def test_evaluate_policy_works(trained: MBPO) -> None:
 
 def test_non_finite_predictions_are_dropped_or_raise(trained: MBPO, monkeypatch: pytest.MonkeyPatch) -> None:
     wm = trained.world_model
-    real_sample = wm.ensemble.sample
+    real_sample = wm.model.sample
 
     def half_nan(x: torch.Tensor, u: torch.Tensor, generator: Any = None) -> torch.Tensor:
         out = real_sample(x, u, generator)
@@ -244,12 +216,12 @@ def test_non_finite_predictions_are_dropped_or_raise(trained: MBPO, monkeypatch:
         return out
 
     before, dropped = trained.model_buffer.size(), trained.model_nonfinite
-    monkeypatch.setattr(wm.ensemble, "sample", half_nan)
+    monkeypatch.setattr(wm.model, "sample", half_nan)
     stored = trained.branch(10)
     assert stored == 5 and trained.model_nonfinite == dropped + 5
     assert trained.model_buffer.size() == before + 5
     assert np.isfinite(trained.model_buffer.next_observations[: trained.model_buffer.size()]).all()
-    monkeypatch.setattr(wm.ensemble, "sample", lambda x, u, generator=None: torch.full_like(x, float("inf")))
+    monkeypatch.setattr(wm.model, "sample", lambda x, u, generator=None: torch.full_like(x, float("inf")))
     with pytest.raises(PlanningError, match="non-finite"):
         trained.branch(10)
 

@@ -5,13 +5,16 @@ progress bar, TensorBoard logger, ``reset_num_timesteps``), ``predict``, the rep
 ``save_replay_buffer``, VecEnvs and the zip format are SB3's. What differs is the policy and
 ``train``:
 
-- the policy (:class:`PlannerPolicy`) owns a forward model, the reward (the env's exact torch
-  reward where it exports one, else a learned one) and a planner; its action is a plan;
+- the policy (:class:`PlannerPolicy`) owns a :class:`~mbrl_agents.models.world_model.WorldModel`
+  (forward model, the env's exact reward and termination where it exports them, else learned
+  ones) and a planner; its action is a plan. :class:`MPCPolicy` plans through the one
+  receding-horizon layer, :class:`~mbrl_agents.control.mpc.MPC`;
 - ``train`` refits the model on everything in the replay buffer (every ``refit_every`` env
   steps, after ``learning_starts`` uniform-random steps) and logs ``model/...``;
 - every planned action logs ``plan/decision_ms``, ``plan/iterations``, ``plan/predicted_return``.
 
-Reward becomes cost in exactly one place, :meth:`PlannerPolicy.cost`. Terminations, where the
+Reward becomes cost in exactly one place, :meth:`WorldModel.cost
+<mbrl_agents.models.world_model.WorldModel.cost>`. Terminations, where the
 env has them (a known function or a learned classifier), enter the plan through an "alive" flag
 appended to the state: after a predicted termination a rollout earns nothing.
 
@@ -31,7 +34,8 @@ import pathlib
 import time
 import warnings
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -39,20 +43,23 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv
+from stable_baselines3.common.vec_env import VecEnv
 from torch import Tensor, nn
 
+import envs  # noqa: F401  - registers the mbrl/ env ids, whose exact functions the agents read
+from mbrl_agents.configs import build_config, plain
+from mbrl_agents.control.mpc import MPC
+from mbrl_agents.models.base import ForwardModel
 from mbrl_agents.models.data import DataError, Transitions
 from mbrl_agents.models.reward import LearnedReward, RewardConfig, RewardFn, known_reward
-from mbrl_agents.models.termination import LearnedTermination, TerminationFn, known_termination
+from mbrl_agents.models.termination import TerminationFn, known_termination
+from mbrl_agents.models.world_model import WorldModel
 
-SelfMB = TypeVar("SelfMB", bound="ModelBasedAlgorithm")
-
-
-#: ``step(x (..., d), u (..., m)) -> x' (..., d)``: one model step of a plan's rollout.
-Step = Callable[[Tensor, Tensor], Tensor]
+SelfLoad = TypeVar("SelfLoad", bound="SafeLoad")
 
 
 class PlanningError(RuntimeError):
@@ -60,7 +67,7 @@ class PlanningError(RuntimeError):
 
 
 # --------------------------------------------------------------------------------------------
-# the env's functions and the data
+# the env's functions, the world model and the data
 # --------------------------------------------------------------------------------------------
 
 
@@ -85,31 +92,48 @@ def env_functions(env_id: str | None, env_kwargs: dict[str, Any] | None = None
         env.close()
 
 
-def restore_learned(
-    state: dict[str, Any], learned_reward: Any, learned_termination: LearnedTermination | None,
-    obs_dim: int, seed: int,
-) -> LearnedTermination | None:
-    """Loads the saved learned reward (into ``learned_reward``, when both exist) and termination.
-
-    Args:
-        state: an ``extra_state`` dict with ``learned_reward`` / ``learned_termination`` entries
-            (state dicts or None).
-        learned_reward: the policy's learned reward model, or None (the env's reward is known).
-        learned_termination: the policy's current learned termination model, or None.
-        obs_dim: observation size for a termination model rebuilt from the state.
-        seed: its seed.
+def env_identity(env: VecEnv | None) -> tuple[str | None, dict[str, Any]]:
+    """The id and constructor arguments of a VecEnv's first env, where they are plain data.
 
     Returns:
-        The learned termination model to keep: rebuilt from the state when it holds one, else
-        ``learned_termination`` unchanged.
+        ``(env_id, env_kwargs)``; ``(None, {})`` without an env, a spec, or with arguments that
+        are not JSON (then the env's functions cannot be rebuilt from the id, on load least of all).
     """
-    if state["learned_reward"] is not None and learned_reward is not None:
-        learned_reward.load_state_dict(state["learned_reward"])
-    if state["learned_termination"] is None:
-        return learned_termination
-    restored = LearnedTermination(obs_dim, seed=seed)
-    restored.load_state_dict(state["learned_termination"])
-    return restored
+    if env is None:
+        return None, {}
+    spec = env.get_attr("spec", 0)[0]
+    if spec is None:
+        return None, {}
+    kwargs = dict(spec.kwargs)
+    try:
+        json.dumps(kwargs)
+    except TypeError:
+        return None, {}
+    return spec.id, kwargs
+
+
+def make_world_model(model: ForwardModel, obs_dim: int, act_dim: int, env_id: str | None,
+                     env_kwargs: dict[str, Any] | None, reward: dict[str, Any] | None, seed: int,
+                     device: str | torch.device = "cpu") -> WorldModel:
+    """The world model of an agent: ``model`` with the env's exact reward and termination where known.
+
+    Args:
+        model: the forward model.
+        obs_dim: d.
+        act_dim: m.
+        env_id: the env's Gymnasium id (None: learn reward and termination).
+        env_kwargs: the env's constructor arguments (its reward may depend on them).
+        reward: :class:`~mbrl_agents.models.reward.RewardConfig` overrides for a learned reward.
+        seed: seeds the learned models and the world model's generator.
+        device: the generator's device.
+
+    Raises:
+        ValueError: for an unknown reward setting.
+    """
+    known_r, known_t = env_functions(env_id, env_kwargs)
+    config = build_config(RewardConfig, {"seed": int(seed), **(reward or {})}, "reward")
+    return WorldModel(model, obs_dim, act_dim, reward=known_r, termination=known_t, reward_config=config,
+                      seed=int(seed), device=device)
 
 
 def buffer_transitions(buffer: ReplayBuffer, action_space: spaces.Box,
@@ -122,28 +146,100 @@ def buffer_transitions(buffer: ReplayBuffer, action_space: spaces.Box,
     return Transitions(data.obs, act, data.next_obs, data.reward, data.terminated)
 
 
-def _jsonable(value: Any) -> Any:
-    """Tuples to lists, recursively (what JSON makes of them anyway)."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return value
+def fit_and_log(fit: Callable[[Transitions], dict[str, float]], data: Transitions, logger: Logger,
+                who: str, num_timesteps: int) -> dict[str, float] | None:
+    """Runs a world-model fit and records ``model/...``; None when the data do not allow one yet.
+
+    Args:
+        fit: the fit, e.g. :meth:`PlannerPolicy.fit` or :meth:`WorldModel.fit`.
+        data: every real transition.
+        logger: SB3's logger.
+        who: the agent's name, for messages.
+        num_timesteps: env steps so far, for messages.
+
+    Raises:
+        PlanningError: if a metric of the fit is not finite (a diverged model).
+    """
+    t0 = time.perf_counter()
+    try:
+        metrics = fit(data)
+    except DataError as err:
+        warnings.warn(f"{who}: model fit skipped at {num_timesteps} steps: {err}", stacklevel=3)
+        return None
+    bad = [k for k, v in metrics.items() if not math.isfinite(v)]
+    if bad:
+        raise PlanningError(f"{who}: the model fit diverged (non-finite {', '.join(bad)})")
+    logger.record("model/fit_time_s", time.perf_counter() - t0)
+    logger.record("model/n_transitions", len(data))
+    for key, value in metrics.items():
+        logger.record(f"model/{key}", value)
+    return metrics
 
 
-def _box_spec(space: spaces.Space[Any]) -> dict[str, Any]:
-    if not isinstance(space, spaces.Box):
-        raise ValueError(f"model-based agents need Box spaces, got {type(space).__name__}")
-    return {"low": space.low.tolist(), "high": space.high.tolist(), "shape": list(space.shape),
-            "dtype": str(space.dtype)}
+# --------------------------------------------------------------------------------------------
+# threads
+# --------------------------------------------------------------------------------------------
 
 
-def _box(spec: dict[str, Any]) -> spaces.Box:
-    dtype = np.dtype(spec["dtype"])
-    shape = tuple(spec["shape"])
-    low = np.asarray(spec["low"], dtype=dtype).reshape(shape)
-    high = np.asarray(spec["high"], dtype=dtype).reshape(shape)
-    return spaces.Box(low=low, high=high, shape=shape, dtype=dtype)  # type: ignore[arg-type]
+def resolve_threads(threads: int | str | None, device: torch.device) -> int | None:
+    """The torch thread count an agent runs with: ``"auto"`` is 1 on the CPU, untouched on a GPU.
+
+    Why 1: planning and small-model fits are sequences of small tensor ops, whose time is per-op
+    overhead; extra intra-op threads only add synchronisation (on 2 cores, a PETS decision took
+    110 ms with one thread and 140 ms with two).
+
+    Args:
+        threads: ``"auto"``, a positive count, or None (leave torch's setting alone).
+        device: the agent's device.
+
+    Raises:
+        ValueError: for anything else.
+    """
+    if threads is None:
+        return None
+    if threads == "auto":
+        return 1 if device.type == "cpu" else None
+    if isinstance(threads, str) or int(threads) < 1:
+        raise ValueError(f"threads must be 'auto', None or a count >= 1, got {threads!r}")
+    return int(threads)
+
+
+@contextmanager
+def torch_threads(count: int | None) -> Iterator[None]:
+    """Runs the block with ``count`` torch threads and restores the previous count (None: unchanged)."""
+    before = torch.get_num_threads()
+    if count is None or count == before:
+        yield
+        return
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+class ThreadScope:
+    """Mixin of our algorithms: ``learn`` and ``predict`` run with :attr:`threads` torch threads.
+
+    The setting is scoped: the caller's thread count is restored afterwards, so the library
+    changes no global state (and nothing on import).
+    """
+
+    threads: int | str | None
+    device: torch.device
+
+    def _thread_count(self) -> int | None:
+        return resolve_threads(getattr(self, "threads", "auto"), self.device)
+
+    def learn(self, *args: Any, **kwargs: Any) -> Any:
+        """SB3's ``learn``, with the agent's thread setting."""
+        with torch_threads(self._thread_count()):
+            return super().learn(*args, **kwargs)  # type: ignore[misc]
+
+    def predict(self, *args: Any, **kwargs: Any) -> Any:
+        """SB3's ``predict``, with the agent's thread setting."""
+        with torch_threads(self._thread_count()):
+            return super().predict(*args, **kwargs)  # type: ignore[misc]
 
 
 # --------------------------------------------------------------------------------------------
@@ -152,10 +248,10 @@ def _box(spec: dict[str, Any]) -> spaces.Box:
 
 
 class PlannerPolicy(BasePolicy):
-    """An SB3 policy whose actions are plans on a learned model (subclasses choose both).
+    """An SB3 policy whose actions are plans on a :class:`~mbrl_agents.models.world_model.WorldModel`.
 
-    Subclasses implement :meth:`_build_model`, :meth:`_fit_model` and :meth:`_plan`, and may add
-    to :meth:`_planner_state` / :meth:`_load_planner_state`.
+    Subclasses implement :meth:`_build_model` (the forward model) and :meth:`_plan`, and may add
+    to :meth:`_planner_state` / :meth:`_load_planner_state` and :meth:`reset_planner`.
 
     Args:
         observation_space: a flat Box.
@@ -188,31 +284,25 @@ class PlannerPolicy(BasePolicy):
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         # a parameter-less anchor, so that SB3's ``policy.device`` follows ``.to(device)``
         self._anchor = nn.Parameter(torch.empty(0, device=torch.device(device)), requires_grad=False)
-        self.known_reward, self.known_termination = env_functions(env_id, env_kwargs)
-        self.learned_reward: LearnedReward | None = None
-        if self.known_reward is None:
-            self.learned_reward = LearnedReward(self.obs_dim, self.act_dim,
-                                                RewardConfig(**{"seed": self.seed_value, **(reward or {})}))
-        self.learned_termination: LearnedTermination | None = None
         self.generator = torch.Generator(device=self.device).manual_seed(self.seed_value)
         self.u_low = torch.as_tensor(action_space.low.reshape(-1), dtype=torch.float64)
         self.u_high = torch.as_tensor(action_space.high.reshape(-1), dtype=torch.float64)
-        self.model: Any = self._build_model()
-        self.fitted = False
+        self.world_model = make_world_model(self._build_model(), self.obs_dim, self.act_dim, env_id,
+                                            env_kwargs, reward, self.seed_value, self.device)
         self.last_plan: dict[str, float] = {}
 
     # ------------------------------------------------------------------ subclass hooks
 
-    def _build_model(self) -> Any:
-        raise NotImplementedError
-
-    def _fit_model(self, data: Transitions) -> dict[str, float]:
-        """Fits ``self.model``; returns metrics."""
+    def _build_model(self) -> ForwardModel:
+        """The forward model (unfitted)."""
         raise NotImplementedError
 
     def _plan(self, obs: Tensor, starts: Tensor) -> tuple[Tensor, dict[str, float]]:
         """Actions ``(B, m)`` for observations ``(B, d)`` (float64) and episode starts ``(B,)``."""
         raise NotImplementedError
+
+    def _after_fit(self) -> None:
+        """Called after every fit (e.g. to re-solve a stationary control law)."""
 
     def _planner_state(self) -> dict[str, Any]:
         return {}
@@ -223,82 +313,65 @@ class PlannerPolicy(BasePolicy):
     def reset_planner(self) -> None:
         """Forgets every warm start (a new model makes old plans stale)."""
 
-    # ------------------------------------------------------------------ model, reward, cost
+    # ------------------------------------------------------------------ the world model's parts
 
     @property
-    def ready(self) -> bool:
-        """Whether the model has been fitted (before that, the agent acts uniformly at random)."""
-        return self.fitted
+    def model(self) -> ForwardModel:
+        """The forward model (the world model's)."""
+        return self.world_model.model
 
-    def fit(self, data: Transitions) -> dict[str, float]:
-        """Fits the dynamics model (and the learned reward / termination where needed).
+    @property
+    def known_reward(self) -> RewardFn | None:
+        """The env's exact reward, or None."""
+        return self.world_model.known_reward
 
-        Returns:
-            Metrics keyed for the ``model/`` TensorBoard section.
-        """
-        metrics = {k: float(v) for k, v in self._fit_model(data).items()}
-        if self.learned_reward is not None:
-            metrics.update(self.learned_reward.fit(data))
-        if self.known_termination is None and bool(data.terminated.any()):
-            if self.learned_termination is None:
-                self.learned_termination = LearnedTermination(self.obs_dim, seed=self.seed_value)
-            metrics.update(self.learned_termination.fit(data))
-        self.fitted = True
-        self.reset_planner()
-        return metrics
+    @property
+    def learned_reward(self) -> LearnedReward | None:
+        """The learned reward (envs without a known one), or None."""
+        return self.world_model.learned_reward
 
-    def reward(self, obs: Tensor, act: Tensor) -> Tensor:
-        """Reward ``(...)`` of ``obs (..., d)``, ``act (..., m)``: the env's, or the learned one."""
-        if self.known_reward is not None:
-            return self.known_reward(obs, act)
-        assert self.learned_reward is not None
-        return self.learned_reward(obs, act)
-
-    def terminated(self, obs: Tensor) -> Tensor | None:
-        """Bool ``(...)``: ``obs (..., d)`` is terminal; None if the env is not known to terminate."""
-        if self.known_termination is not None:
-            return self.known_termination(obs)
-        if self.learned_termination is not None and self.learned_termination.fitted:
-            return self.learned_termination(obs)
-        return None
+    @property
+    def known_termination(self) -> TerminationFn | None:
+        """The env's exact termination, or None."""
+        return self.world_model.known_termination
 
     @property
     def has_termination(self) -> bool:
         """Whether plans carry an alive flag (the env can terminate)."""
-        return self.known_termination is not None or (
-            self.learned_termination is not None and self.learned_termination.fitted)
+        return self.world_model.has_termination
+
+    @property
+    def fitted(self) -> bool:
+        """Whether the world model has been fitted."""
+        return self.world_model.fitted
+
+    @fitted.setter
+    def fitted(self, value: bool) -> None:
+        self.world_model.fitted = bool(value)
+
+    @property
+    def ready(self) -> bool:
+        """Whether the model has been fitted (before that, the agent acts uniformly at random)."""
+        return self.world_model.fitted
+
+    def reward(self, obs: Tensor, act: Tensor) -> Tensor:
+        """Reward ``(...)`` of ``obs (..., d)``, ``act (..., m)``: the env's, or the learned one."""
+        return self.world_model.reward(obs, act)
 
     def cost(self, x: Tensor, u: Tensor) -> Tensor:
-        """The planning cost of a step: minus the reward, zero after a (predicted) termination.
+        """The planning cost of a step (:meth:`~mbrl_agents.models.world_model.WorldModel.cost`)."""
+        return self.world_model.cost(x, u)
 
-        Args:
-            x: ``(..., d)`` observations, or ``(..., d + 1)`` with the alive flag last when
-                :attr:`has_termination`.
-            u: ``(..., m)`` actions.
+    def fit(self, data: Transitions) -> dict[str, float]:
+        """Fits the world model, then makes old plans stale.
+
+        Returns:
+            Metrics keyed for the ``model/`` TensorBoard section.
         """
-        if self.has_termination:
-            return -self.reward(x[..., :-1], u) * x[..., -1]
-        return -self.reward(x, u)
-
-    def with_termination(self, step: Step) -> Step:
-        """``step`` on observations, extended by the alive flag when the env can terminate."""
-        if not self.has_termination:
-            return step
-
-        def augmented(x: Tensor, u: Tensor) -> Tensor:
-            nxt = step(x[..., :-1], u)
-            done = self.terminated(nxt)
-            assert done is not None
-            alive = x[..., -1:] * (~done).to(x.dtype)[..., None]
-            return torch.cat((nxt, alive), dim=-1)
-
-        return augmented
-
-    def planning_state(self, obs: Tensor) -> Tensor:
-        """``obs (B, d)`` with the alive flag (1) appended when the env can terminate."""
-        if self.has_termination:
-            return torch.cat((obs, torch.ones_like(obs[..., :1])), dim=-1)
-        return obs
+        metrics = self.world_model.fit(data)
+        self._after_fit()
+        self.reset_planner()
+        return metrics
 
     # ------------------------------------------------------------------ acting
 
@@ -364,27 +437,126 @@ class PlannerPolicy(BasePolicy):
     # ------------------------------------------------------------------ persistence
 
     def get_extra_state(self) -> dict[str, Any]:
-        """Model, learned reward/termination and planner state (tensors and plain data only)."""
-        return {
-            "fitted": self.fitted,
-            "model": self.model.state_dict() if self.fitted else None,
-            "learned_reward": None if self.learned_reward is None or not self.fitted
-            else self.learned_reward.state_dict(),
-            "learned_termination": None if self.learned_termination is None
-            else self.learned_termination.state_dict(),
-            "generator": self.generator.get_state(),
-            "planner": self._planner_state(),
-        }
+        """The policy's generator and planner state (the world model saves its own)."""
+        return {"generator": self.generator.get_state(), "planner": self._planner_state()}
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
         """Restores :meth:`get_extra_state`."""
-        self.fitted = bool(state["fitted"])
-        if state["model"] is not None:
-            self.model.load_state_dict(state["model"])
-        self.learned_termination = restore_learned(state, self.learned_reward, self.learned_termination,
-                                                   self.obs_dim, self.seed_value)
         self.generator.set_state(state["generator"])
         self._load_planner_state(state["planner"])
+
+
+class MPCPolicy(PlannerPolicy):
+    """A planner policy that acts through one batched :class:`~mbrl_agents.control.mpc.MPC`.
+
+    Subclasses implement :meth:`_new_mpc`; episode starts reset the MPC's plans of those envs,
+    a refit invalidates (``invalidate_on_refit``) or forgets its plans.
+    """
+
+    #: after a refit: True keeps the old plan as a warm candidate (MPC.invalidate), False forgets it
+    invalidate_on_refit: ClassVar[bool] = False
+    #: the dtype plans are made in
+    dtype: torch.dtype = torch.float64
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._mpc: MPC | None = None
+
+    def _new_mpc(self) -> MPC:
+        raise NotImplementedError
+
+    @property
+    def mpc(self) -> MPC:
+        """The receding-horizon controller (made on first use)."""
+        if self._mpc is None:
+            self._mpc = self._new_mpc()
+        return self._mpc
+
+    @property
+    def stale(self) -> bool:
+        """Whether the next decision re-plans cold because the plan predates the last refit."""
+        return self._mpc is not None and self._mpc.stale
+
+    def reset_planner(self) -> None:
+        if self._mpc is None:
+            return
+        if self.invalidate_on_refit:
+            self._mpc.invalidate()
+        else:
+            self._mpc.reset()
+
+    def _plan_info(self, mpc: MPC) -> dict[str, float]:
+        """Diagnostics of the last decision (``plan/...``)."""
+        plan = mpc.plan
+        assert plan is not None
+        info = {"replanned": float(mpc.last_event != "tube")}
+        if mpc.last_event != "tube":
+            info.update(iterations=float(plan.iterations), predicted_return=float(-plan.cost.mean()))
+        return info
+
+    def _plan(self, obs: Tensor, starts: Tensor) -> tuple[Tensor, dict[str, float]]:
+        mpc = self.mpc
+        if bool(starts.any()):
+            mpc.reset(starts.to(obs.device))
+        x = self.world_model.planning_state(obs.to(self.dtype))
+        u = mpc.act(x)
+        return u.to(torch.float64), self._plan_info(mpc)
+
+    def _planner_state(self) -> dict[str, Any]:
+        return {"mpc": None if self._mpc is None else self._mpc.state_dict()}
+
+    def _load_planner_state(self, state: dict[str, Any]) -> None:
+        self._mpc = None
+        if state.get("mpc") is not None:
+            self.mpc.load_state_dict(state["mpc"])
+
+
+# --------------------------------------------------------------------------------------------
+# persistence shared by our algorithms
+# --------------------------------------------------------------------------------------------
+
+
+class SafeLoad:
+    """Mixin: SB3's ``load`` without unpickling anything from the file.
+
+    Every item SB3 would deserialise with cloudpickle is replaced (:func:`safe_load_objects`):
+    the spaces are rebuilt from their saved bounds, the policy class is the agent's, the rest
+    (last observations, episode buffers ...) is reset. Weights are loaded with
+    ``torch.load(weights_only=True)``.
+    """
+
+    @classmethod
+    def _safe_policy_class(cls) -> type[BasePolicy]:
+        raise NotImplementedError
+
+    @classmethod
+    def _safe_objects(cls, safe: dict[str, Any]) -> dict[str, Any]:
+        """Hook: adjust the replacements (e.g. items that ``_setup_model`` rebuilds)."""
+        return safe
+
+    @classmethod
+    def load(cls: type[SelfLoad], path: str | pathlib.Path | io.BufferedIOBase,  # type: ignore[misc]
+             env: GymEnv | str | None = None, device: torch.device | str = "auto",
+             custom_objects: dict[str, Any] | None = None, print_system_info: bool = False,
+             force_reset: bool = True, **kwargs: Any) -> SelfLoad:
+        """SB3's ``load``, without unpickling anything from the file.
+
+        Args:
+            path: the zip (with or without ``.zip``) or a file-like.
+            env: an env, VecEnv or env id to continue on (None: prediction only).
+            device, print_system_info, force_reset, kwargs: as in SB3.
+            custom_objects: replacements that take precedence over the safe ones.
+
+        Raises:
+            ValueError: if the file was not saved by this agent.
+        """
+        safe = cls._safe_objects(safe_load_objects(path, cls._safe_policy_class(), cls.__name__))
+        safe.update(custom_objects or {})
+        if isinstance(env, str):
+            env = gym.make(env)
+        return super().load(path, env=env, device=device,  # type: ignore[misc,no-any-return]
+                            custom_objects=safe, print_system_info=print_system_info,
+                            force_reset=force_reset, **kwargs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -392,7 +564,7 @@ class PlannerPolicy(BasePolicy):
 # --------------------------------------------------------------------------------------------
 
 
-class ModelBasedAlgorithm(OffPolicyAlgorithm):
+class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
     """The lecture's loop as an SB3 algorithm: random steps, then fit the model and plan.
 
     Args:
@@ -402,6 +574,8 @@ class ModelBasedAlgorithm(OffPolicyAlgorithm):
         refit_every: refit the model every this many steps of the (vectorised) env, i.e. every
             ``refit_every * n_envs`` transitions.
         buffer_size: replay buffer capacity (transitions per env).
+        threads: torch threads inside ``learn`` / ``predict`` (``"auto"``: 1 on the CPU, see
+            :func:`resolve_threads`; None: leave torch's setting); restored afterwards.
         tensorboard_log, verbose, device, seed: as in SB3.
         policy: the policy class (SB3's ``load`` passes it; leave it to the subclass).
     """
@@ -412,7 +586,8 @@ class ModelBasedAlgorithm(OffPolicyAlgorithm):
     def __init__(self, env: GymEnv | str | None, policy_kwargs: dict[str, Any] | None = None,
                  learning_starts: int = 200, refit_every: int = 50, buffer_size: int = 1_000_000,
                  tensorboard_log: str | None = None, verbose: int = 0, device: torch.device | str = "auto",
-                 seed: int | None = None, policy: Any = None, _init_setup_model: bool = True) -> None:
+                 seed: int | None = None, policy: Any = None, threads: int | str | None = "auto",
+                 _init_setup_model: bool = True) -> None:
         if refit_every < 1 or learning_starts < 0:
             raise ValueError(f"need refit_every >= 1 and learning_starts >= 0, got {refit_every}, "
                              f"{learning_starts}")
@@ -421,27 +596,24 @@ class ModelBasedAlgorithm(OffPolicyAlgorithm):
             policy_class, env,  # type: ignore[arg-type]
             learning_rate=0.0, buffer_size=buffer_size, learning_starts=learning_starts, batch_size=256,
             train_freq=(int(refit_every), "step"), gradient_steps=1,
-            policy_kwargs=_jsonable(policy_kwargs or {}), tensorboard_log=tensorboard_log,
+            policy_kwargs=plain(policy_kwargs or {}), tensorboard_log=tensorboard_log,
             verbose=verbose, device=device, support_multi_env=True, seed=seed, sde_support=False,
             supported_action_spaces=(spaces.Box,),
         )
         self.refit_every = int(refit_every)
+        self.threads = threads
+        resolve_threads(threads, self.device)  # fail early on a bad value
         self.agent_class = type(self).__name__
-        self.env_id: str | None = None
+        self.env_id, self.env_kwargs = env_identity(self.env)
         self.spaces_spec: dict[str, Any] | None = None
-        self.env_kwargs: dict[str, Any] = {}
         if self.env is not None:
-            spec = self.env.get_attr("spec", 0)[0]
-            self.env_id = spec.id if spec is not None else None
-            kwargs = dict(spec.kwargs) if spec is not None else {}
-            try:
-                json.dumps(kwargs)
-            except TypeError:  # not plain data: the env's functions cannot be rebuilt from the id
-                self.env_id, kwargs = None, {}
-            self.env_kwargs = kwargs
             self.spaces_spec = spaces_spec(self.observation_space, self.action_space)
         if _init_setup_model:
             self._setup_model()
+
+    @classmethod
+    def _safe_policy_class(cls) -> type[BasePolicy]:
+        return cls.policy_class_default
 
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
@@ -482,21 +654,8 @@ class ModelBasedAlgorithm(OffPolicyAlgorithm):
         assert self.replay_buffer is not None
         assert isinstance(self.action_space, spaces.Box)
         data = buffer_transitions(self.replay_buffer, self.action_space)
-        t0 = time.perf_counter()
-        try:
-            metrics = self.policy.fit(data)
-        except DataError as err:
-            warnings.warn(f"{type(self).__name__}: model fit skipped at {self.num_timesteps} steps: {err}",
-                          stacklevel=2)
+        if fit_and_log(self.policy.fit, data, self.logger, type(self).__name__, self.num_timesteps) is None:
             return
-        bad = [k for k, v in metrics.items() if not math.isfinite(v)]
-        if bad:
-            raise PlanningError(f"{type(self).__name__}: the model fit diverged "
-                                f"(non-finite {', '.join(bad)})")
-        self.logger.record("model/fit_time_s", time.perf_counter() - t0)
-        self.logger.record("model/n_transitions", len(data))
-        for key, value in metrics.items():
-            self.logger.record(f"model/{key}", value)
         self._n_updates += 1
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 
@@ -508,7 +667,8 @@ class ModelBasedAlgorithm(OffPolicyAlgorithm):
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
                 deterministic: bool = False) -> tuple[np.ndarray, Any]:
         """SB3's ``predict``: the planned action(s) for ``observation (d,)`` or ``(B, d)``."""
-        return self.policy.predict(observation, state, episode_start, deterministic)
+        with torch_threads(self._thread_count()):
+            return self.policy.predict(observation, state, episode_start, deterministic)
 
     # ------------------------------------------------------------------ persistence
 
@@ -520,23 +680,20 @@ class ModelBasedAlgorithm(OffPolicyAlgorithm):
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy"], []
 
-    @classmethod
-    def load(cls: type[SelfMB], path: str | pathlib.Path | io.BufferedIOBase, env: GymEnv | str | None = None,
-             device: torch.device | str = "auto", custom_objects: dict[str, Any] | None = None,
-             print_system_info: bool = False, force_reset: bool = True, **kwargs: Any) -> SelfMB:
-        """SB3's ``load``, without unpickling anything from the file.
 
-        Every item SB3 would deserialise with cloudpickle is replaced: the spaces are rebuilt from
-        their saved bounds, the policy class is this agent's, the rest (last observations,
-        episode buffers) is reset. Weights are loaded with ``torch.load(weights_only=True)``.
-        """
-        safe = safe_load_objects(path, cls.policy_class_default, cls.__name__)
-        safe.update(custom_objects or {})
-        if isinstance(env, str):
-            env = gym.make(env)
-        model = super().load(path, env=env, device=device, custom_objects=safe,
-                             print_system_info=print_system_info, force_reset=force_reset, **kwargs)
-        return model
+def _box_spec(space: spaces.Space[Any]) -> dict[str, Any]:
+    if not isinstance(space, spaces.Box):
+        raise ValueError(f"model-based agents need Box spaces, got {type(space).__name__}")
+    return {"low": space.low.tolist(), "high": space.high.tolist(), "shape": list(space.shape),
+            "dtype": str(space.dtype)}
+
+
+def _box(spec: dict[str, Any]) -> spaces.Box:
+    dtype = np.dtype(spec["dtype"])
+    shape = tuple(spec["shape"])
+    low = np.asarray(spec["low"], dtype=dtype).reshape(shape)
+    high = np.asarray(spec["high"], dtype=dtype).reshape(shape)
+    return spaces.Box(low=low, high=high, shape=shape, dtype=dtype)  # type: ignore[arg-type]
 
 
 def spaces_spec(observation_space: spaces.Space[Any], action_space: spaces.Space[Any]) -> dict[str, Any]:
@@ -589,5 +746,6 @@ def _zip_data(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
     return data
 
 
-__all__ = ["ModelBasedAlgorithm", "PlannerPolicy", "PlanningError", "buffer_transitions", "env_functions",
-           "safe_load_objects", "spaces_spec"]
+__all__ = ["MPCPolicy", "ModelBasedAlgorithm", "PlannerPolicy", "PlanningError", "SafeLoad", "ThreadScope",
+           "buffer_transitions", "env_functions", "env_identity", "fit_and_log", "make_world_model",
+           "resolve_threads", "safe_load_objects", "spaces_spec", "torch_threads"]

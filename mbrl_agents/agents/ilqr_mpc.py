@@ -21,19 +21,18 @@ dozen steps made these cold starts frequent during training.
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import replace
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from mbrl_agents.agents.base import ModelBasedAlgorithm
-from mbrl_agents.agents.pets import EnsemblePolicy, ensemble_overrides
+from mbrl_agents.agents.base import ModelBasedAlgorithm, MPCPolicy
+from mbrl_agents.agents.forward_models import build_forward_model, ensemble_overrides
+from mbrl_agents.configs import build_config
 from mbrl_agents.control import ILQRConfig, ilqr
-from mbrl_agents.control.mpc import MPC, MPCConfig, shift
-from mbrl_agents.models.data import Transitions
+from mbrl_agents.control.mpc import MPC, MPCConfig
 from mbrl_agents.models.ensemble import EnsembleConfig
-from mbrl_agents.models.gp import GPConfig, GPDynamics
 from mbrl_agents.types import Dynamics, PlanResult
 
 #: The models iLQR can plan on: the probabilistic ensemble's mean, or a GP's posterior mean.
@@ -66,10 +65,10 @@ def best_of(result: PlanResult) -> tuple[PlanResult, Tensor]:
     return plan, index
 
 
-class ILQRPolicy(EnsemblePolicy):
+class ILQRPolicy(MPCPolicy):
     """iLQR-MPC on the ensemble mean, with multi-start solves where no warm start exists.
 
-    Args (beyond :class:`~mbrl_agents.agents.pets.EnsemblePolicy`'s):
+    Args (beyond :class:`~mbrl_agents.agents.base.PlannerPolicy`'s):
         replan_every: re-plan every this many steps (tube feedback in between).
         ilqr_config: :class:`~mbrl_agents.control.ILQRConfig` overrides (``max_iterations`` ...).
         multi_start: initial action sequences of a plan without a warm start (episode start, or
@@ -83,7 +82,9 @@ class ILQRPolicy(EnsemblePolicy):
             re-simulating its actions first (:func:`~mbrl_agents.control.ilqr`'s ``X0``): one
             model rollout fewer per re-plan, about a quarter less time per decision; off by
             default, as on the swing-up it scored lower (see ``hyperparams/ilqr.yml``).
-        model: ``"ensemble"`` (default) or ``"gp"`` (:class:`~mbrl_agents.models.gp.GPDynamics`).
+        model: ``"ensemble"`` (default) or ``"gp"`` (:class:`~mbrl_agents.models.gp.GPDynamics`),
+            built by :func:`~mbrl_agents.agents.forward_models.build_forward_model`.
+        ensemble: :class:`~mbrl_agents.models.ensemble.EnsembleConfig` overrides for ``model="ensemble"``.
         gp: :class:`~mbrl_agents.models.gp.GPConfig` overrides for ``model="gp"``.
 
     Raises:
@@ -91,54 +92,39 @@ class ILQRPolicy(EnsemblePolicy):
             ``multi_start_iterations`` below 1.
     """
 
+    #: a refit keeps the old plan as one start of the next (multi-start) solve
+    invalidate_on_refit = True
+
     def __init__(self, *args: Any, replan_every: int = 1, ilqr_config: dict[str, Any] | None = None,
                  multi_start: int = 6, multi_start_iterations: int = 3, real_time: bool = False,
-                 model: str = "ensemble", gp: dict[str, Any] | None = None, **kwargs: Any) -> None:
+                 model: str = "ensemble", ensemble: dict[str, Any] | None = None,
+                 gp: dict[str, Any] | None = None, **kwargs: Any) -> None:
         if model not in MODELS:
             raise ValueError(f"unknown model {model!r}; valid: {', '.join(MODELS)}")
         if int(multi_start) < 1 or int(multi_start_iterations) < 1:
             raise ValueError(f"need multi_start >= 1 and multi_start_iterations >= 1, got {multi_start}, "
                              f"{multi_start_iterations}")
-        self.model_kind, self.gp_overrides = model, dict(gp or {})
+        self.model_kind = model
+        self.model_overrides = dict((ensemble if model == "ensemble" else gp) or {})
         self.replan_every = int(replan_every)
         self.multi_start = int(multi_start)
         self.ilqr_overrides = dict(ilqr_config or {})
         super().__init__(*args, **kwargs)
         self.dtype = torch.float64
-        valid = {f.name for f in fields(ILQRConfig)}
-        bad = sorted(set(self.ilqr_overrides) - valid)
-        if bad:
-            raise ValueError(f"unknown iLQR setting(s) {bad}; valid: {', '.join(sorted(valid))}")
         values = {"u_min": self.u_low.to(self.device), "u_max": self.u_high.to(self.device),
                   "max_iterations": 5, "final_gains": self.replan_every > 1, **self.ilqr_overrides}
-        self.config = ILQRConfig(**values)
+        self.config = build_config(ILQRConfig, values, "iLQR")
         self.start_config = replace(self.config, max_iterations=int(multi_start_iterations))
         self.mpc_config = MPCConfig(self.horizon, self.replan_every, warm_states=bool(real_time))
         self.mid = (0.5 * (self.u_low + self.u_high)).to(self.device)  # (m,) centre of the action box
-        self._mpc: MPC | None = None
-        self._stale = False  # the plan predates the model's last fit
-
-    def reset_planner(self) -> None:
-        """After a refit: the next decision is a multi-start solve, the old plan one of its starts."""
-        self._stale = True
 
     def _build_model(self) -> Any:
-        if self.model_kind == "gp":
-            valid = {f.name for f in fields(GPConfig)}
-            bad = sorted(set(self.gp_overrides) - valid)
-            if bad:
-                raise ValueError(f"unknown GP setting(s) {bad}; valid: {', '.join(sorted(valid))}")
-            return GPDynamics(self.obs_dim, self.act_dim, GPConfig(**self.gp_overrides))
-        return super()._build_model()
-
-    def _fit_model(self, data: Transitions) -> dict[str, float]:
-        if self.model_kind == "gp":
-            return self.model.fit(data)
-        return super()._fit_model(data)
+        return build_forward_model(self.model_kind, self.obs_dim, self.act_dim, self.model_overrides,
+                                   self.seed_value, self.device)
 
     def _new_mpc(self) -> MPC:
         return MPC(self._solve, self.act_dim, self.mpc_config, self.u_low.to(self.device),
-                   self.u_high.to(self.device), initial_action=self.mid)
+                   self.u_high.to(self.device), initial_action=self.mid, cold_planner=self.plan_multi_start)
 
     def mean_dynamics(self, like: Tensor) -> Dynamics:
         """The model's mean next observation ``(x, u) -> x'`` (differentiable) for states like ``like``.
@@ -148,11 +134,17 @@ class ILQRPolicy(EnsemblePolicy):
         (:meth:`~mbrl_agents.models.ensemble.GaussianEnsemble.mean_function`).
         """
         bind = getattr(self.model, "mean_function", None)
-        return self.model.predict_mean if bind is None else bind(like.dtype, like.device, torch.float32)
+        if bind is not None:
+            return bind(like.dtype, like.device, torch.float32)  # type: ignore[no-any-return]
+        mean = getattr(self.model, "predict_mean", None)
+        if mean is not None:
+            return mean  # type: ignore[no-any-return]
+        model = self.model
+        return lambda x, u: model.predict(x, u)[0]
 
     def _solve(self, x0: Tensor, U0: Tensor, config: ILQRConfig | None = None,
                X0: Tensor | None = None) -> PlanResult:
-        dynamics = self.with_termination(self.mean_dynamics(x0))
+        dynamics = self.world_model.with_termination(self.mean_dynamics(x0))
         return ilqr(dynamics, self.cost, x0, U0, config or self.config, X0=X0)
 
     def initial_sequences(self, batch: int, like: Tensor) -> Tensor:
@@ -175,9 +167,12 @@ class ILQRPolicy(EnsemblePolicy):
     def plan_multi_start(self, x: Tensor, warm: Tensor | None = None) -> PlanResult:
         """Solves from every initial sequence (and ``warm``) in one batched call; keeps the cheapest.
 
+        The MPC's cold planner: it runs at episode starts and at the first decision after a refit.
+
         Args:
             x: ``(B, n)`` planning states.
-            warm: ``(B, H, m)`` warm starts to try too (e.g. the plans made before a refit), or None.
+            warm: ``(B, H, m)`` warm starts to try too (e.g. the plans made before a refit, shifted;
+                rows of systems whose episode begins hold the mid action), or None.
 
         Returns:
             The best plan per system, over ``(B,)``; ``info["start"]`` is its index (0 is ``warm``
@@ -189,50 +184,8 @@ class ILQRPolicy(EnsemblePolicy):
         result = self._solve(x.expand(U0.shape[0], *x.shape), U0, self.start_config)
         return best_of(result)[0]
 
-    def _plan(self, obs: Tensor, starts: Tensor) -> tuple[Tensor, dict[str, float]]:
-        if self._mpc is None:
-            self._mpc = self._new_mpc()
-        mpc = self._mpc
-        x = self.planning_state(obs.to(self.dtype))
-        plan = mpc.plan
-        usable = plan is not None and plan.U.shape[:-2] == x.shape[:-1]
-        cold = not usable or self._stale or bool(starts.any())
-        if cold:
-            warm = None
-            if usable and not bool(starts.all()):
-                assert plan is not None
-                warm = shift(plan.U, mpc.steps_since_plan).clone()
-                # a system whose episode begins has nothing to keep: its slot gets the mid action
-                warm[starts.to(warm.device)] = self.mid.to(warm)
-            mpc.restore(self.plan_multi_start(x, warm), 0)
-            self._stale = False
-        before = mpc.plan
-        u = mpc.act(x)
-        plan = mpc.plan
-        assert plan is not None
-        replanned = cold or plan is not before
-        info = {"replanned": float(replanned), "multi_start": float(cold)}
-        if replanned:
-            info.update(iterations=float(plan.iterations), predicted_return=float(-plan.cost.mean()))
-        return u, info
-
-    def _planner_state(self) -> dict[str, Any]:
-        if self._mpc is None or self._mpc.plan is None:
-            return {"plan": None, "stale": self._stale}
-        p = self._mpc.plan
-        return {"plan": {"X": p.X, "U": p.U, "K": p.K, "cost": p.cost}, "since": self._mpc.steps_since_plan,
-                "stale": self._stale}
-
-    def _load_planner_state(self, state: dict[str, Any]) -> None:
-        self._mpc = None
-        self._stale = bool(state.get("stale", False))
-        if state["plan"] is None:
-            return
-        self._mpc = self._new_mpc()
-        p = state["plan"]
-        plan = PlanResult(p["X"], p["U"], p["K"], None, p["cost"], 0,
-                          torch.zeros(p["cost"].shape, dtype=torch.bool), {})
-        self._mpc.restore(plan, int(state["since"]))
+    def _plan_info(self, mpc: MPC) -> dict[str, float]:
+        return {**super()._plan_info(mpc), "multi_start": float(mpc.last_event == "cold")}
 
 
 class ILQR(ModelBasedAlgorithm):
@@ -259,13 +212,15 @@ class ILQR(ModelBasedAlgorithm):
             about a quarter less time per decision; off by default, see ``hyperparams/ilqr.yml``).
         model: ``"ensemble"`` (the probabilistic ensemble's mean) or ``"gp"`` (a GP per state dim).
         ensemble: :class:`~mbrl_agents.models.ensemble.EnsembleConfig` or a dict of overrides of
-            :data:`~mbrl_agents.agents.pets.DEFAULT_ENSEMBLE`.
+            :data:`~mbrl_agents.agents.forward_models.DEFAULT_ENSEMBLE`.
         gp: :class:`~mbrl_agents.models.gp.GPConfig` settings for ``model="gp"``.
         ilqr_config: further :class:`~mbrl_agents.control.ILQRConfig` settings.
         learning_starts: uniform-random steps before the first fit.
         refit_every: refit the model every this many env steps.
         reward: learned-reward settings for envs without a known reward.
         buffer_size, tensorboard_log, verbose, device, seed: as in SB3.
+        threads: torch threads inside ``learn`` / ``predict`` (``"auto"``: 1 on the CPU; None: leave
+            torch's setting), restored afterwards.
     """
 
     policy_class_default = ILQRPolicy
@@ -278,7 +233,7 @@ class ILQR(ModelBasedAlgorithm):
                  refit_every: int = 50, reward: dict[str, Any] | None = None,
                  buffer_size: int = 1_000_000, tensorboard_log: str | None = None, verbose: int = 0,
                  device: torch.device | str = "auto", seed: int | None = None, policy: Any = None,
-                 _init_setup_model: bool = True) -> None:
+                 threads: int | str | None = "auto", _init_setup_model: bool = True) -> None:
         policy_kwargs = {"horizon": int(horizon), "replan_every": int(replan_every), "model": model,
                          "multi_start": int(multi_start),
                          "multi_start_iterations": int(multi_start_iterations),
@@ -288,7 +243,7 @@ class ILQR(ModelBasedAlgorithm):
                          "ensemble": ensemble_overrides(ensemble), "reward": dict(reward or {})}
         super().__init__(env, policy_kwargs=policy_kwargs, learning_starts=learning_starts,
                          refit_every=refit_every, buffer_size=buffer_size, tensorboard_log=tensorboard_log,
-                         verbose=verbose, device=device, seed=seed, policy=policy,
+                         verbose=verbose, device=device, seed=seed, policy=policy, threads=threads,
                          _init_setup_model=_init_setup_model)
 
 

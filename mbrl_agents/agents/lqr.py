@@ -20,9 +20,9 @@ import torch
 from torch import Tensor
 
 from mbrl_agents.agents.base import ModelBasedAlgorithm, PlannerPolicy, PlanningError
+from mbrl_agents.agents.forward_models import build_forward_model
 from mbrl_agents.control import quadratize
 from mbrl_agents.control.lqr import finite_horizon_lqr, infinite_horizon_lqr
-from mbrl_agents.models.data import Transitions
 from mbrl_agents.models.linear import LinearModel
 
 MODES = ("auto", "finite", "infinite")
@@ -79,7 +79,17 @@ class LQRPolicy(PlannerPolicy):
         self._t: Tensor | None = None
 
     def _build_model(self) -> LinearModel:
-        return LinearModel(ridge=self.ridge)
+        model = build_forward_model("linear", self.obs_dim, self.act_dim, {"ridge": self.ridge},
+                                    self.seed_value, self.device)
+        assert isinstance(model, LinearModel)
+        return model
+
+    @property
+    def linear(self) -> LinearModel:
+        """The fitted linear model (the world model's forward model)."""
+        model = self.world_model.model
+        assert isinstance(model, LinearModel)
+        return model
 
     def reset_planner(self) -> None:
         pass  # the step counters stay: a refit mid-episode keeps the time index
@@ -93,13 +103,10 @@ class LQRPolicy(PlannerPolicy):
         Q, R = 0.5 * (Q + Q.T), 0.5 * (R + R.T)
         return Q, R, 0.5 * e.l_ux[0].T, 0.5 * e.l_x[0], 0.5 * e.l_u[0]
 
-    def _fit_model(self, data: Transitions) -> dict[str, float]:
-        metrics = self.model.fit(data)
-        self._solve()
-        return metrics
-
-    def _solve(self) -> None:
-        A, B, c = self.model.A, self.model.B, self.model.c
+    def _after_fit(self) -> None:
+        """Solves the Riccati equation on the newly fitted linear model."""
+        A, B, c = self.linear.A, self.linear.B, self.linear.c
+        assert A is not None and B is not None and c is not None
         Q, R, N, q, r = self.cost_terms()
         try:
             if self.mode == "finite":
@@ -143,6 +150,8 @@ class LQR(ModelBasedAlgorithm):
         refit_every: refit every this many env steps.
         reward: learned-reward settings for envs without a known reward.
         buffer_size, tensorboard_log, verbose, device, seed: as in SB3.
+        threads: torch threads inside ``learn`` / ``predict`` (``"auto"``: 1 on the CPU; None: leave
+            torch's setting), restored afterwards.
     """
 
     policy_class_default = LQRPolicy
@@ -151,11 +160,12 @@ class LQR(ModelBasedAlgorithm):
                  refit_every: int = 50, reward: dict[str, Any] | None = None,
                  buffer_size: int = 1_000_000, tensorboard_log: str | None = None, verbose: int = 0,
                  device: torch.device | str = "auto", seed: int | None = None, policy: Any = None,
-                 _init_setup_model: bool = True) -> None:
+                 threads: int | str | None = "auto", _init_setup_model: bool = True) -> None:
         policy_kwargs = {"mode": mode, "ridge": float(ridge), "reward": dict(reward or {})}
         super().__init__(env, policy_kwargs=policy_kwargs, learning_starts=learning_starts,
                          refit_every=refit_every, buffer_size=buffer_size, tensorboard_log=tensorboard_log,
-                         verbose=verbose, device=device, seed=seed, policy=policy, _init_setup_model=False)
+                         verbose=verbose, device=device, seed=seed, policy=policy, threads=threads,
+                         _init_setup_model=False)
         if self.env is not None:
             spec = self.env.get_attr("spec", 0)[0]
             self.policy_kwargs["episode_steps"] = getattr(spec, "max_episode_steps", None)

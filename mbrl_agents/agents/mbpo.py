@@ -28,20 +28,15 @@ plain data saved next to them (learning-rate schedule, ``train_freq``, ``policy_
 
 from __future__ import annotations
 
-import io
 import json
-import math
-import pathlib
-import time
-import warnings
 from typing import Any, TypeVar
 
-import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, TrainFreq
 from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import VecNormalize
@@ -50,17 +45,19 @@ from torch import Tensor, nn
 
 from mbrl_agents.agents.base import (
     PlanningError,
+    SafeLoad,
+    ThreadScope,
     buffer_transitions,
-    env_functions,
-    restore_learned,
-    safe_load_objects,
+    env_identity,
+    fit_and_log,
+    make_world_model,
+    resolve_threads,
     spaces_spec,
 )
-from mbrl_agents.agents.pets import ensemble_config, ensemble_overrides
-from mbrl_agents.models.data import DataError, Transitions
+from mbrl_agents.agents.forward_models import ensemble_config, ensemble_overrides
+from mbrl_agents.configs import plain
 from mbrl_agents.models.ensemble import EnsembleConfig, GaussianEnsemble
-from mbrl_agents.models.reward import LearnedReward, RewardConfig
-from mbrl_agents.models.termination import LearnedTermination
+from mbrl_agents.models.world_model import WorldModel
 
 SelfMBPO = TypeVar("SelfMBPO", bound="MBPO")
 
@@ -74,17 +71,6 @@ _CLASS_KWARGS: dict[str, tuple[Any, type]] = {
 # --------------------------------------------------------------------------------------------
 # plain-data forms of SAC's non-JSON settings
 # --------------------------------------------------------------------------------------------
-
-
-def _plain(value: Any) -> Any:
-    """Tuples to lists, recursively; numpy scalars to Python numbers."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def _policy_kwargs_spec(policy_kwargs: dict[str, Any] | None) -> dict[str, Any]:
@@ -103,13 +89,13 @@ def _policy_kwargs_spec(policy_kwargs: dict[str, Any] | None) -> dict[str, Any]:
                 raise ValueError(f"policy_kwargs[{key!r}] must be a class of {module.__name__}, got {value}")
             spec[key] = {"class": name}
             continue
-        plain = _plain(value)
+        plain_value = plain(value)
         try:
-            json.dumps(plain)
+            json.dumps(plain_value)
         except TypeError:
             raise ValueError(f"policy_kwargs[{key!r}] = {value!r} is not plain data; MBPO saves its "
                              "settings as JSON (classes only as activation_fn / optimizer_class)") from None
-        spec[key] = plain
+        spec[key] = plain_value
     return spec
 
 
@@ -164,118 +150,6 @@ def _rollout_schedule(rollout_length: int | list[int] | tuple[int, ...]) -> list
 # --------------------------------------------------------------------------------------------
 # the model and its buffers
 # --------------------------------------------------------------------------------------------
-
-
-class WorldModel(nn.Module):
-    """The learned dynamics MBPO branches from, with the reward and termination of its transitions.
-
-    An ``nn.Module`` without parameters, so that SB3 saves it with the policy: its state (in
-    :meth:`get_extra_state`) is tensors and plain data only, readable by
-    ``torch.load(weights_only=True)``.
-
-    Args:
-        obs_dim: d.
-        act_dim: m.
-        config: the ensemble's settings.
-        env_id: Gymnasium id, for the env's exact reward and termination (None: learn them).
-        reward: :class:`~mbrl_agents.models.reward.RewardConfig` overrides (without a known reward).
-        seed: seeds the learned reward / termination and the sampling generator.
-    """
-
-    def __init__(self, obs_dim: int, act_dim: int, config: EnsembleConfig, env_id: str | None,
-                 reward: dict[str, Any] | None = None, seed: int = 0) -> None:
-        super().__init__()
-        self.obs_dim, self.act_dim, self.seed = int(obs_dim), int(act_dim), int(seed)
-        self.ensemble = GaussianEnsemble(self.obs_dim, self.act_dim, config)
-        # only registered ids, never "module:Env" ones (those would import a module named in the file)
-        safe_id = env_id if env_id is not None and ":" not in env_id and env_id in gym.registry else None
-        self.known_reward, self.known_termination = env_functions(safe_id)
-        self.learned_reward: LearnedReward | None = None
-        if self.known_reward is None:
-            cfg = {"seed": self.seed, **(reward or {})}
-            if "hidden" in cfg:
-                cfg["hidden"] = tuple(cfg["hidden"])
-            if "angle_dims" in cfg:
-                cfg["angle_dims"] = tuple(cfg["angle_dims"])
-            self.learned_reward = LearnedReward(self.obs_dim, self.act_dim, RewardConfig(**cfg))
-        self.learned_termination: LearnedTermination | None = None
-        self.generator = torch.Generator(device=self.ensemble.device).manual_seed(self.seed)
-
-    @property
-    def fitted(self) -> bool:
-        """Whether the ensemble (and learned reward) have been fitted."""
-        return self.ensemble.fitted
-
-    def fit(self, data: Transitions) -> dict[str, float]:
-        """Refits the ensemble, and the learned reward / termination where the env has none.
-
-        Returns:
-            Metrics for the ``model/`` section: the ensemble's ``train_loss``, ``holdout_nll``,
-            ``holdout_mse``, ``epochs``, ``holdout_rmse_delta_frac`` (mean over dims) and the
-            learned models' ``reward_*`` / ``termination_*``.
-
-        Raises:
-            DataError: for too few or non-finite transitions.
-        """
-        metrics = self.ensemble.fit(data)
-        keep = ("train_loss", "holdout_nll", "holdout_mse", "epochs")
-        out = {k: float(metrics[k]) for k in keep}
-        fracs = [v for k, v in metrics.items() if k.startswith("holdout_rmse_delta_frac_")]
-        out["holdout_rmse_delta_frac"] = sum(fracs) / max(len(fracs), 1)
-        if self.learned_reward is not None:
-            out.update({k: float(v) for k, v in self.learned_reward.fit(data).items() if k != "epochs"})
-        if self.known_termination is None and bool(data.terminated.any()):
-            if self.learned_termination is None:
-                self.learned_termination = LearnedTermination(self.obs_dim, seed=self.seed)
-            out.update(self.learned_termination.fit(data))
-        return out
-
-    @torch.no_grad()
-    def step(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """One sampled model step (TS-1) of a batch.
-
-        Args:
-            obs: ``(N, d)`` observations (float64).
-            act: ``(N, m)`` actions in env units (float64).
-
-        Returns:
-            ``next_obs (N, d)``, ``reward (N,)`` (of ``obs`` and ``act``, as the env rewards a
-            step) and bool ``terminated (N,)`` (of ``next_obs``; all False if the env never
-            terminates, as far as known).
-        """
-        nxt = self.ensemble.sample(obs, act, self.generator)
-        if self.known_reward is not None:
-            rew = self.known_reward(obs, act)
-        else:
-            assert self.learned_reward is not None
-            rew = self.learned_reward(obs, act)
-        if self.known_termination is not None:
-            done = self.known_termination(nxt)
-        elif self.learned_termination is not None and self.learned_termination.fitted:
-            done = self.learned_termination(nxt)
-        else:
-            done = torch.zeros(obs.shape[0], dtype=torch.bool, device=obs.device)
-        return nxt, rew.to(obs.dtype), done.to(torch.bool)
-
-    def get_extra_state(self) -> dict[str, Any]:
-        """Ensemble, learned reward / termination and the sampling generator (tensors, plain data)."""
-        fitted = self.fitted
-        return {
-            "ensemble": self.ensemble.state_dict() if fitted else None,
-            "learned_reward": None if self.learned_reward is None or not fitted
-            else self.learned_reward.state_dict(),
-            "learned_termination": None if self.learned_termination is None
-            else self.learned_termination.state_dict(),
-            "generator": self.generator.get_state(),
-        }
-
-    def set_extra_state(self, state: dict[str, Any]) -> None:
-        """Restores :meth:`get_extra_state`."""
-        if state["ensemble"] is not None:
-            self.ensemble.load_state_dict(state["ensemble"])
-        self.learned_termination = restore_learned(state, self.learned_reward, self.learned_termination,
-                                                   self.obs_dim, self.seed)
-        self.generator.set_state(state["generator"].cpu())
 
 
 class ModelReplayBuffer(ReplayBuffer):
@@ -359,7 +233,7 @@ class MixedReplayBuffer:
 # --------------------------------------------------------------------------------------------
 
 
-class MBPO(SAC):
+class MBPO(SafeLoad, ThreadScope, SAC):
     """MBPO: SAC trained on real and short model-branched transitions (``--algo mbpo``).
 
     Args:
@@ -372,7 +246,7 @@ class MBPO(SAC):
         model_retain_steps: the model buffer keeps the rollouts of this many env steps
             (capacity ``rollouts_per_step * max k * model_retain_steps``).
         ensemble: :class:`~mbrl_agents.models.ensemble.EnsembleConfig` or overrides of
-            :data:`~mbrl_agents.agents.pets.DEFAULT_ENSEMBLE` (5 members, 3 x 128 SiLU).
+            :data:`~mbrl_agents.agents.forward_models.DEFAULT_ENSEMBLE` (5 members, 3 x 128 SiLU).
         reward: :class:`~mbrl_agents.models.reward.RewardConfig` overrides, for envs without a
             known reward.
         learning_starts: uniform-random env steps before the first model fit and SAC update.
@@ -390,6 +264,9 @@ class MBPO(SAC):
             ``optimizer_class`` may be classes of ``torch.nn`` / ``torch.optim``).
         tensorboard_log, verbose, device, seed: as in SB3.
         policy: the SAC policy (``"MlpPolicy"`` or a ``SACPolicy`` subclass).
+        threads: torch threads inside ``learn`` / ``predict`` (``"auto"``: 1 on the CPU; None:
+            leave torch's setting), restored afterwards
+            (:func:`~mbrl_agents.agents.base.resolve_threads`).
         sac_kwargs: further keyword arguments of :class:`~stable_baselines3.SAC`
             (``target_update_interval``, ``use_sde``, ``replay_buffer_kwargs`` ...); ``n_steps``
             must stay 1 and ``optimize_memory_usage`` False (the ensemble fits on the buffer).
@@ -413,8 +290,8 @@ class MBPO(SAC):
                  target_entropy: str | float = "auto", train_freq: int | tuple[int, str] = 1,
                  policy_kwargs: dict[str, Any] | None = None, tensorboard_log: str | None = None,
                  verbose: int = 0, device: torch.device | str = "auto", seed: int | None = None,
-                 policy: str | type[SACPolicy] = "MlpPolicy", _init_setup_model: bool = True,
-                 **sac_kwargs: Any) -> None:
+                 policy: str | type[SACPolicy] = "MlpPolicy", threads: int | str | None = "auto",
+                 _init_setup_model: bool = True, **sac_kwargs: Any) -> None:
         if int(sac_kwargs.get("n_steps", 1)) != 1:
             raise ValueError("MBPO needs n_steps=1 (model transitions are single steps)")
         if sac_kwargs.get("optimize_memory_usage", False):
@@ -447,15 +324,17 @@ class MBPO(SAC):
         self.real_ratio = float(real_ratio)
         self.model_train_freq = int(model_train_freq)
         self.model_retain_steps = int(model_retain_steps)
-        self.ensemble = _plain(dict(ensemble or {}))
-        self.reward = _plain(dict(reward or {}))
+        self.ensemble = plain(dict(ensemble or {}))
+        self.reward = plain(dict(reward or {}))
         ensemble_config(self.ensemble, 0, torch.device("cpu"))  # fail early on unknown keys
+        self.threads = threads
+        resolve_threads(threads, self.device)
         self.learning_rate_spec = _learning_rate_spec(learning_rate)
         self.train_freq_spec = [int(train_freq), "step"] if isinstance(train_freq, int) \
             else [int(train_freq[0]), str(train_freq[1])]
         self.policy_kwargs_spec = _policy_kwargs_spec(self.policy_kwargs)
         self.agent_class = "MBPO"
-        self.env_id: str | None = None
+        self.env_id, self.env_kwargs = env_identity(self.env)
         self.spaces_spec: dict[str, Any] | None = None
         self.model_fit_step: int | None = None  # num_timesteps at the last model fit
         self.rollout_step: int | None = None  # num_timesteps at the last branching
@@ -463,8 +342,6 @@ class MBPO(SAC):
         if self.env is not None:
             if not isinstance(self.observation_space, spaces.Box) or len(self.observation_space.shape) != 1:
                 raise ValueError(f"MBPO needs a flat Box observation space, got {self.observation_space}")
-            spec = self.env.get_attr("spec", 0)[0]
-            self.env_id = spec.id if spec is not None else None
             self.spaces_spec = spaces_spec(self.observation_space, self.action_space)
         self.world_model: WorldModel
         self.model_buffer: ModelReplayBuffer
@@ -485,8 +362,10 @@ class MBPO(SAC):
         obs_dim = int(np.prod(self.observation_space.shape))
         act_dim = int(np.prod(self.action_space.shape))
         seed = int(self.seed or 0)
-        cfg = ensemble_config(self.ensemble, seed, self.device)
-        self.world_model = WorldModel(obs_dim, act_dim, cfg, self.env_id, self.reward, seed)
+        ensemble = GaussianEnsemble(obs_dim, act_dim, ensemble_config(self.ensemble, seed, self.device))
+        env_kwargs = getattr(self, "env_kwargs", {})  # absent in files saved before it was kept
+        self.world_model = make_world_model(ensemble, obs_dim, act_dim, self.env_id, env_kwargs, self.reward,
+                                            seed, ensemble.device)
         capacity = self.rollouts_per_step * max(self.rollout_length[2:]) * self.model_retain_steps
         self.model_buffer = ModelReplayBuffer(capacity, self.observation_space, self.action_space,
                                               device=self.device, n_envs=1)
@@ -541,21 +420,11 @@ class MBPO(SAC):
         self.logger.record("train/real_fraction", mixed.n_real(batch_size) / batch_size)
 
     def _fit_and_log(self) -> None:
-        t0 = time.perf_counter()
-        try:
-            metrics = self.fit_model()
-        except DataError as err:  # retried after model_train_freq more steps
-            self.model_fit_step = self.num_timesteps
-            warnings.warn(f"MBPO: model fit skipped at {self.num_timesteps} steps: {err}", stacklevel=3)
-            return
-        bad = [k for k, v in metrics.items() if not math.isfinite(v)]
-        if bad:
-            raise PlanningError(f"MBPO: the model fit diverged (non-finite {', '.join(bad)})")
-        self.logger.record("model/fit_time_s", time.perf_counter() - t0)
-        assert self.replay_buffer is not None
-        self.logger.record("model/n_transitions", self.replay_buffer.size() * self.replay_buffer.n_envs)
-        for key, value in metrics.items():
-            self.logger.record(f"model/{key}", value)
+        assert self.replay_buffer is not None and isinstance(self.action_space, spaces.Box)
+        data = buffer_transitions(self.replay_buffer, self.action_space)
+        # a fit the data do not allow yet is retried after model_train_freq more steps
+        self.model_fit_step = self.num_timesteps
+        fit_and_log(self.world_model.fit, data, self.logger, "MBPO", self.num_timesteps)
 
     def fit_model(self) -> dict[str, float]:
         """Fits the model on every real transition now (e.g. after ``load_replay_buffer``).
@@ -656,36 +525,20 @@ class MBPO(SAC):
         return [*state_dicts, "world_model"], variables
 
     @classmethod
-    def load(cls: type[SelfMBPO], path: str | pathlib.Path | io.BufferedIOBase,  # type: ignore[override]
-             env: GymEnv | str | None = None, device: torch.device | str = "auto",
-             custom_objects: dict[str, Any] | None = None, print_system_info: bool = False,
-             force_reset: bool = True, **kwargs: Any) -> SelfMBPO:
-        """SB3's ``load``, without unpickling anything from the file.
+    def _safe_policy_class(cls) -> type[BasePolicy]:
+        return SACPolicy
 
-        Every item SB3 would deserialise with cloudpickle is replaced: the spaces are rebuilt from
-        their saved bounds, the policy class is SAC's ``MlpPolicy`` (pass ``custom_objects=
-        {"policy_class": ...}`` for a subclass), the learning-rate schedule, ``train_freq`` and
-        ``policy_kwargs`` are rebuilt from their plain copies, the rest (last observations,
-        episode buffers, action noise) is reset. Weights -- SAC's and the model's -- are read
-        with ``torch.load(weights_only=True)``.
+    @classmethod
+    def _safe_objects(cls, safe: dict[str, Any]) -> dict[str, Any]:
+        """SB3 reads ``policy_kwargs`` before ``_setup_model`` rebuilds it from its plain copy.
 
-        Args:
-            path: the zip (with or without ``.zip``) or a file-like.
-            env: an env, VecEnv or env id to continue on (None: prediction only).
-            device, print_system_info, force_reset, kwargs: as in SB3.
-            custom_objects: replacements that take precedence over the safe ones.
-
-        Raises:
-            ValueError: if the file was not saved by MBPO.
+        The learning-rate schedule, ``train_freq`` and ``policy_kwargs`` are rebuilt there; the
+        policy class is SAC's ``MlpPolicy`` (pass ``custom_objects={"policy_class": ...}`` for a
+        subclass).
         """
-        safe = safe_load_objects(path, SACPolicy, "MBPO")
-        if "policy_kwargs" in safe:  # SB3 reads it before _setup_model rebuilds it from the plain copy
+        if "policy_kwargs" in safe:
             safe["policy_kwargs"] = {}
-        safe.update(custom_objects or {})
-        if isinstance(env, str):
-            env = gym.make(env)
-        return super().load(path, env=env, device=device, custom_objects=safe,
-                            print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+        return safe
 
 
-__all__ = ["MBPO", "MixedReplayBuffer", "ModelReplayBuffer", "WorldModel"]
+__all__ = ["MBPO", "MixedReplayBuffer", "ModelReplayBuffer"]

@@ -6,10 +6,12 @@ enough of SB3's interface for ``evaluate_policy``, ``EvalCallback`` and ``script
 ``predict(obs, state, episode_start, deterministic) -> (action, state)``, ``get_env``,
 ``num_timesteps``, ``save``/``load``; ``learn`` accepts only ``total_timesteps=0``.
 
-The oracle reads the env's model through :func:`envs.gym_models.env_model` (our ``mbrl/`` envs
-and Gymnasium's ``Pendulum-v1``), recovers the state from each observation, and runs
-receding-horizon iLQR or CEM on it with ``cost = -reward`` -- the one place where reward becomes
-cost for these agents.
+The oracle is a planner on the env's *exact* world model: :func:`envs.gym_models.env_model` (our
+``mbrl/`` envs and Gymnasium's ``Pendulum-v1``) gives the dynamics and reward, which become a
+:meth:`WorldModel.exact <mbrl_agents.models.world_model.WorldModel.exact>` (whose ``cost`` is where
+reward becomes cost, as for every agent); each observation's state is recovered, and one batched
+receding-horizon iLQR or CEM (:class:`~mbrl_agents.control.mpc.MPC`) plans for all the VecEnv's
+envs at once.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from envs.gym_models import env_model
 from mbrl_agents.control import CEMConfig, ILQRConfig, cem, ilqr
 from mbrl_agents.control.mpc import MPC, MPCConfig
+from mbrl_agents.models.world_model import WorldModel
 from mbrl_agents.types import PlanResult
 
 
@@ -104,24 +107,25 @@ class _NonLearningAgent:
         starts = np.ones(len(batch), dtype=bool) if episode_start is None else np.asarray(episode_start, bool)
         if not np.all(np.isfinite(batch)):
             raise ValueError("predict got a non-finite observation")
-        actions = np.stack([self._act(batch[i], i, bool(starts[i])) for i in range(len(batch))])
+        actions = self._act(batch, starts.reshape(-1))
         return (actions[0] if single else actions), state
 
-    def _act(self, obs: np.ndarray, index: int, episode_start: bool) -> np.ndarray:
+    def _act(self, obs: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        """Actions ``(B, m)`` for observations ``(B, d)`` and episode starts ``(B,)``."""
         raise NotImplementedError
 
 
 class RandomAgent(_NonLearningAgent):
     """Uniform random actions over the action box: the zero of the normalised score."""
 
-    def _act(self, obs: np.ndarray, index: int, episode_start: bool) -> np.ndarray:
+    def _act(self, obs: np.ndarray, starts: np.ndarray) -> np.ndarray:
         space = self.action_space
         assert isinstance(space, gym.spaces.Box)
-        return self._rng.uniform(space.low, space.high).astype(space.dtype)
+        return np.stack([self._rng.uniform(space.low, space.high).astype(space.dtype) for _ in obs])
 
 
 class _OracleMPC(_NonLearningAgent):
-    """Receding-horizon planning on the env's exact model, one MPC per parallel env."""
+    """Receding-horizon planning on the env's exact world model, one batched MPC for all envs."""
 
     def __init__(self, env: str | gym.Env | VecEnv, horizon: int = 30, replan_every: int = 1,
                  **kwargs: Any) -> None:
@@ -131,30 +135,29 @@ class _OracleMPC(_NonLearningAgent):
         self._planner_kwargs = kwargs
         self.model = env_model(_first_env(self.env))
         self.dtype = torch.float64
+        m = int(np.prod(self.action_space.shape or (1,)))
+        self.world_model = WorldModel.exact(self.model.dynamics, self.model.reward, self.model.state_dim, m)
         self.u_min = torch.as_tensor(self.model.action_low, dtype=self.dtype, device=self.device)
         self.u_max = torch.as_tensor(self.model.action_high, dtype=self.dtype, device=self.device)
-        self._mpcs: dict[int, MPC] = {}
+        self.mpc = MPC(self._plan, int(self.u_min.numel()), MPCConfig(self.horizon, self.replan_every),
+                       self.u_min, self.u_max, self.model.state_diff)
 
     def _hyperparams(self) -> dict[str, Any]:
         return {"horizon": self.horizon, "replan_every": self.replan_every, **self._planner_kwargs}
 
     def cost(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """The planning cost: minus the env's reward."""
-        return -self.model.reward(x, u)
+        """The planning cost: minus the env's reward (the exact world model's cost)."""
+        return self.world_model.cost(x, u)
 
     def _plan(self, x0: torch.Tensor, U0: torch.Tensor) -> PlanResult:
         raise NotImplementedError
 
-    def _act(self, obs: np.ndarray, index: int, episode_start: bool) -> np.ndarray:
-        mpc = self._mpcs.get(index)
-        if mpc is None:
-            mpc = MPC(self._plan, int(self.u_min.numel()), MPCConfig(self.horizon, self.replan_every),
-                      self.u_min, self.u_max, self.model.state_diff)
-            self._mpcs[index] = mpc
-        if episode_start:
-            mpc.reset()
+    def _act(self, obs: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        mask = torch.as_tensor(starts, device=self.device)
+        if bool(mask.any()):
+            self.mpc.reset(mask)
         x = self.model.state_from_obs(torch.as_tensor(obs, dtype=self.dtype, device=self.device))
-        u = mpc.act(x)
+        u = self.mpc.act(x)
         if not torch.isfinite(u).all():
             raise RuntimeError(f"{type(self).__name__}: the planner returned a non-finite action")
         return u.detach().cpu().numpy().astype(self.action_space.dtype)  # type: ignore[arg-type]

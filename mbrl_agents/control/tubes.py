@@ -12,7 +12,6 @@ solutions from a few start states becomes a global feedback policy with no onlin
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -20,18 +19,13 @@ import torch
 from torch import Tensor
 
 from mbrl_agents.control.ilqr import ILQRConfig, ilqr
-from mbrl_agents.types import Dynamics, FinalCost, PlanResult, StepCost
+from mbrl_agents.types import Dynamics, FinalCost, PlanResult, StateDiff, StepCost, euclidean_diff
 
 if TYPE_CHECKING:
     from mbrl_agents.control.mpc import MPC
 
-#: ``state_diff(x (..., n), X (..., n)) -> (..., n)``: the difference x - X, e.g. with angles wrapped.
-StateDiff = Callable[[Tensor, Tensor], Tensor]
-
-
-def euclidean_diff(x: Tensor, X: Tensor) -> Tensor:
-    """The plain difference ``x - X``."""
-    return x - X
+# StateDiff and euclidean_diff are defined in mbrl_agents.types (mpc needs them too); importing them
+# from here still works.
 
 
 def _bound(b: object, m: int, like: Tensor) -> Tensor | None:
