@@ -26,11 +26,18 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
 
-import mujoco
 import numpy as np
 import torch
-from gymnasium import spaces
-from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+from gymnasium import error, spaces
+
+try:
+    import mujoco
+    from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+except (ImportError, error.DependencyNotInstalled) as _err:  # gymnasium raises the latter without mujoco
+    raise ImportError(
+        f'mbrl/BallPaddle-v0 (envs.ball_paddle) needs MuJoCo, which could not be imported ({_err}); '
+        'install it with: pip install "mbrl_agents[mujoco]"'
+    ) from _err
 
 from envs._common import Array, validate_action
 

@@ -23,6 +23,7 @@ from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 from torch import nn
 
+import envs  # noqa: F401  - registers the mbrl/ env ids (the YAML files name them)
 from mbrl_agents.agents import ILQR, LQR, PETS, CEMOracle, ILQROracle, RandomAgent
 from mbrl_agents.agents.mbpo import MBPO
 

@@ -30,7 +30,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv
 
-import mbrl_agents  # noqa: F401  - registers the mbrl/ envs
+import envs  # noqa: F401  - registers the mbrl/ env ids
+import mbrl_agents
 from mbrl_agents.algos import (
     ALGOS,
     AlgoSpec,

@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 
 import pytest
@@ -18,12 +19,31 @@ ROOT = Path(__file__).resolve().parent.parent
 TRAIN = ROOT / "scripts" / "train.py"
 SUMMARY_KEYS = {"algo", "env", "seed", "total_timesteps", "wall_time_s", "eval", "final_return_mean",
                 "final_return_std"}
-#: Tiny budgets: enough for every algorithm to update its networks at least once.
-SMOKE = {
-    "sac": ["--total-timesteps", "200", "--hyperparams", "learning_starts=100", "batch_size=32"],
-    "td3": ["--total-timesteps", "200", "--hyperparams", "learning_starts=100", "batch_size=32"],
-    "ppo": ["--total-timesteps", "128", "--n-envs", "1", "--hyperparams", "n_steps=64", "batch_size=32",
-            "n_epochs=1"],
+SWING_UP = "mbrl/PendulumSwingUp-v0"
+#: A tiny ensemble, fitted in a few epochs: the smoke runs check the plumbing, not the model.
+TINY_ENSEMBLE = "ensemble={members: 2, hidden: [16, 16], epochs: 5}"
+#: Per registered algorithm: the env and CLI arguments of its smoke run. Tiny budgets, enough for
+#: every learning algorithm to update its networks (or fit its model) at least once; the
+#: act-only agents (oracles, random) take ``--total-timesteps 0`` and are only evaluated.
+SMOKE: dict[str, tuple[str, list[str]]] = {
+    "sac": (SWING_UP, ["--total-timesteps", "200", "--hyperparams", "learning_starts=100", "batch_size=32"]),
+    "td3": (SWING_UP, ["--total-timesteps", "200", "--hyperparams", "learning_starts=100", "batch_size=32"]),
+    "ppo": (SWING_UP, ["--total-timesteps", "128", "--n-envs", "1", "--hyperparams", "n_steps=64",
+                       "batch_size=32", "n_epochs=1"]),
+    "ilqr-oracle": (SWING_UP, ["--total-timesteps", "0", "--hyperparams", "horizon=10", "max_iterations=1"]),
+    "cem-oracle": (SWING_UP, ["--total-timesteps", "0", "--hyperparams", "horizon=10", "population=20",
+                              "num_elites=5", "iterations=1"]),
+    "random": (SWING_UP, ["--total-timesteps", "0"]),
+    # LQR needs a quadratic reward: the LQ env
+    "lqr": ("mbrl/LinearQuadratic-v0", ["--total-timesteps", "100", "--hyperparams", "learning_starts=40",
+                                        "refit_every=50"]),
+    "ilqr": (SWING_UP, ["--total-timesteps", "100", "--hyperparams", "learning_starts=40", "refit_every=50",
+                        "horizon=10", "max_iterations=1", "multi_start=1", "replan_every=5", TINY_ENSEMBLE]),
+    "pets": (SWING_UP, ["--total-timesteps", "100", "--hyperparams", "learning_starts=40", "refit_every=50",
+                        "horizon=5", "population=16", "iterations=1", "particles=2", TINY_ENSEMBLE]),
+    "mbpo": (SWING_UP, ["--total-timesteps", "100", "--hyperparams", "learning_starts=40",
+                        "model_train_freq=50", "rollouts_per_step=10", "gradient_steps=1", "batch_size=32",
+                        "rollout_length=1", TINY_ENSEMBLE]),
 }
 
 
@@ -33,37 +53,48 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
                           env=env, timeout=300)
 
 
+def _without_smoke_budget(registered: Iterable[str]) -> list[str]:
+    return sorted(set(registered) - set(SMOKE))
+
+
 def test_every_registered_algo_has_a_smoke_budget() -> None:
-    assert {"sac", "td3", "ppo"} <= set(ALGOS)
-    assert set(SMOKE) <= set(ALGOS)
+    assert {"sac", "td3", "ppo", "pets", "mbpo"} <= set(ALGOS)
+    assert _without_smoke_budget(ALGOS) == [], "add a smoke run to SMOKE for every registered algo"
+    assert _without_smoke_budget([*ALGOS, "new-algo"]) == ["new-algo"]  # the check can fail
+    assert set(SMOKE) <= set(ALGOS), f"smoke runs of algos that are not registered: {set(SMOKE) - set(ALGOS)}"
 
 
 @pytest.mark.parametrize("algo", sorted(SMOKE))
 def test_smoke_run_writes_summary_and_tensorboard(algo: str, tmp_path: Path) -> None:
     summary_path = tmp_path / "summary.json"
-    proc = _run(["--algo", algo, "--env", "mbrl/PendulumSwingUp-v0", "--seed", "1", "--eval-freq", "100",
+    env_id, args = SMOKE[algo]
+    proc = _run(["--algo", algo, "--env", env_id, "--seed", "1", "--eval-freq", "100",
                  "--eval-episodes", "1", "--tensorboard-log", str(tmp_path / "tb"), "--json-summary",
-                 str(summary_path), "--save-path", str(tmp_path / "model"), *SMOKE[algo]], tmp_path)
+                 str(summary_path), "--save-path", str(tmp_path / "model"), *args], tmp_path)
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(summary_path.read_text())
     assert set(summary) == SUMMARY_KEYS
-    assert (summary["algo"], summary["env"], summary["seed"]) == (algo, "mbrl/PendulumSwingUp-v0", 1)
-    budget = int(SMOKE[algo][1])
+    assert (summary["algo"], summary["env"], summary["seed"]) == (algo, env_id, 1)
+    budget = int(args[args.index("--total-timesteps") + 1])
     assert summary["total_timesteps"] == budget
     assert summary["eval"], "no evaluation recorded"
     steps = [e["timesteps"] for e in summary["eval"]]
     assert steps == sorted(steps) and steps[-1] >= budget
     for record in summary["eval"]:
         assert set(record) == {"timesteps", "return_mean", "return_std"}
-        assert -10_000 < record["return_mean"] <= 0  # 200 steps of a reward in [-(pi^2+...), 0]
+        assert -10_000 < record["return_mean"] <= 0  # both envs: 100-200 steps of a reward <= 0
     assert summary["final_return_mean"] == summary["eval"][-1]["return_mean"]
+    saved = [p.name for p in tmp_path.glob("model.*")]
+    assert "model.zip" in saved or "model.json" in saved, saved  # SB3's zip; act-only agents keep settings
+    assert "eval @" in proc.stdout
+    if budget == 0:  # act-only agents: no learn() call, so no TensorBoard run (the summary has the eval)
+        return
     runs = list((tmp_path / "tb").iterdir())
-    assert len(runs) == 1 and runs[0].name.startswith(f"{algo}_mbrl-PendulumSwingUp-v0_s1")
+    assert len(runs) == 1 and runs[0].name.startswith(f"{algo}_{env_id.replace('/', '-')}_s1")
     assert any(p.name.startswith("events.out.tfevents") for p in runs[0].iterdir())
     config = yaml.safe_load((runs[0] / "config.yml").read_text())
     assert config["algo"] == algo and config["total_timesteps"] == budget
-    assert (tmp_path / "model.zip").exists()
-    assert "eval @" in proc.stdout and "TensorBoard" in proc.stdout
+    assert "TensorBoard" in proc.stdout
 
 
 def test_eval_lands_in_tensorboard(tmp_path: Path) -> None:

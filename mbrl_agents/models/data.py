@@ -10,11 +10,14 @@ Notation: ``N`` transitions, ``obs (N, n)``, ``act (N, m)``, ``next_obs (N, n)``
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-from stable_baselines3.common.buffers import ReplayBuffer
 from torch import Tensor
+
+if TYPE_CHECKING:  # models load no SB3: the buffer is only read through its attributes
+    from stable_baselines3.common.buffers import ReplayBuffer
 
 
 class DataError(ValueError):

@@ -48,6 +48,7 @@ from torch.autograd.function import once_differentiable
 
 from mbrl_agents.models.base import IOTransform
 from mbrl_agents.models.data import DataError, Transitions
+from mbrl_agents.models.moment_matching import moment_match as _moment_match
 
 _LOG_2PI = math.log(2 * math.pi)
 
@@ -526,9 +527,7 @@ class GaussianProcess:
         self, mu: Tensor, Sigma: Tensor, include_noise: bool = True
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Exact moments for a Gaussian input; see :func:`mbrl_agents.models.moment_matching.moment_match`."""
-        from mbrl_agents.models.moment_matching import moment_match
-
-        return moment_match(self, mu, Sigma, include_noise)
+        return _moment_match(self, mu, Sigma, include_noise)
 
     # ------------------------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, Any]:

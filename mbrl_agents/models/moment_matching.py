@@ -37,13 +37,14 @@ hyper-parameters (when they require grad); first derivatives only.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from mbrl_agents.models.gp import GaussianProcess, GPPosterior
+if TYPE_CHECKING:  # types only: gp imports this module (GaussianProcess.moment_match), not the reverse
+    from mbrl_agents.models.gp import GaussianProcess, GPPosterior
 
 _BUFFER_ELEMENTS = 2**17
 """Size of the ``(chunk, M, M)`` work buffer of :func:`_pair_sums` (1 MiB in float64): the batch is

@@ -7,14 +7,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import gymnasium as gym
 import torch
 from torch import Tensor, nn
 
 from mbrl_agents.models.base import IOTransform
 from mbrl_agents.models.data import DataError, Transitions
+
+if TYPE_CHECKING:  # models load no Gymnasium: an env is only passed in
+    import gymnasium as gym
 
 RewardFn = Callable[[Tensor, Tensor], Tensor]
 

@@ -6,14 +6,16 @@ Notation: ``x (..., n)`` observations (the state *after* a step), results bool `
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import gymnasium as gym
 import torch
 from torch import Tensor, nn
 
 from mbrl_agents.models.base import IOTransform
 from mbrl_agents.models.data import DataError, Transitions
+
+if TYPE_CHECKING:  # models load no Gymnasium: an env is only passed in
+    import gymnasium as gym
 
 TerminationFn = Callable[[Tensor], Tensor]
 
