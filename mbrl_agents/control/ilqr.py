@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -204,17 +205,37 @@ def _tensor(a: np.ndarray, device: torch.device) -> Tensor:
 
 @dataclass
 class _Backward:
+    """One backward pass: the local feedback law and the expected improvement of its step."""
+
     K: Tensor
+    """``(..., T, m, n)`` feedback gains (zero rows in clamped action dims)."""
     k: Tensor
+    """``(..., T, m)`` feed-forward steps."""
     dV1: Tensor
+    """``(...)`` first-order term of the expected cost change, ``sum_t k_t^T Q_u,t``."""
     dV2: Tensor
+    """``(...)`` second-order term, ``1/2 sum_t k_t^T Q_uu,t k_t``."""
     ok: Tensor
+    """``(...)`` bool: ``Q_uu + mu I`` was positive definite (on the free set) at every step."""
 
 
 def _backward(
     dynamics: Dynamics, cost: StepCost, final_cost: FinalCost | None, X: Tensor, U: Tensor, mu: Tensor,
     lo: Tensor | None, hi: Tensor | None, config: ILQRConfig,
 ) -> _Backward:
+    """Derivatives along ``(X, U)`` and the box-DDP backward recursion (module docstring).
+
+    Args:
+        dynamics, cost, final_cost: as in :func:`ilqr`.
+        X: ``(..., T+1, n)`` nominal states.
+        U: ``(..., T, m)`` nominal actions.
+        mu: ``(...)`` regularisation of ``Q_uu``, per problem.
+        lo, hi: ``(m,)`` control bounds or None.
+        config: solver settings (derivative method, box-QP iterations).
+
+    Returns:
+        The gains, feed-forward steps and expected improvement, on ``X``'s device.
+    """
     # The derivatives come in one batched torch call; the recursion over t is inherently
     # sequential and, at model-based-RL sizes, pure per-op overhead, so it runs in NumPy (about
     # 1 us per small op against torch's 5-10 us), in the joint variable z = (x, u) so that one
@@ -300,11 +321,36 @@ def _backward(
     return _Backward(K=back(K, -3), k=back(k, -2), dV1=back(dV1), dV2=back(dV2), ok=back(ok))
 
 
+class _Rollouts(NamedTuple):
+    """The line search's candidate trajectories, one per step size ``a`` (``A`` of them)."""
+
+    X: Tensor
+    """``(A, ..., T+1, n)`` states."""
+    U: Tensor
+    """``(A, ..., T, m)`` actions."""
+    J: Tensor
+    """``(A, ...)`` costs."""
+
+
 def _forward(
     dynamics: Dynamics, cost: StepCost, final_cost: FinalCost | None, x0: Tensor, X: Tensor, U: Tensor,
     K: Tensor, k: Tensor, alphas: Tensor, lo: Tensor | None, hi: Tensor | None,
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Rolls out ``u = U + a k + K (x - X)`` for every step size at once: (a, ..., T+1, n) etc."""
+) -> _Rollouts:
+    """Rolls out ``u = U + a k + K (x - X)`` from ``x0 (..., n)`` for every step size ``a`` at once.
+
+    Args:
+        dynamics, cost, final_cost: as in :func:`ilqr`.
+        x0: ``(..., n)`` initial states.
+        X: ``(..., T+1, n)`` nominal states.
+        U: ``(..., T, m)`` nominal actions.
+        K: ``(..., T, m, n)`` feedback gains.
+        k: ``(..., T, m)`` feed-forward steps.
+        alphas: ``(A,)`` step sizes.
+        lo, hi: ``(m,)`` control bounds or None.
+
+    Returns:
+        The ``A`` rolled-out trajectories and their costs.
+    """
     batch, (T, m), n, A = U.shape[:-2], U.shape[-2:], X.shape[-1], alphas.shape[0]
     P = math.prod(batch)
     # Rows (problem, step size): each step's feedback is then one batched product per problem,
@@ -323,8 +369,8 @@ def _forward(
         us.append(u)
     Xn, Un = torch.stack(xs, dim=-2), torch.stack(us, dim=-2)  # (P, A, T+1, n), (P, A, T, m)
     Jn = trajectory_cost(cost, Xn, Un, final_cost)  # (P, A)
-    return (Xn.transpose(0, 1).reshape(A, *batch, T + 1, n), Un.transpose(0, 1).reshape(A, *batch, T, m),
-            Jn.transpose(0, 1).reshape(A, *batch))
+    return _Rollouts(Xn.transpose(0, 1).reshape(A, *batch, T + 1, n),
+                     Un.transpose(0, 1).reshape(A, *batch, T, m), Jn.transpose(0, 1).reshape(A, *batch))
 
 
 def _checked_cost(
@@ -342,6 +388,191 @@ def _checked_cost(
     if not torch.isfinite(J).all():
         raise ValueError("the initial trajectory has a non-finite cost (check x0, U0 and the dynamics)")
     return J
+
+
+def _check_problem(x0: Tensor, U0: Tensor) -> None:
+    """Validates the shapes and values of ``x0 (..., n)`` and ``U0 (..., T, m)``.
+
+    Raises:
+        ValueError: for mismatched batch dims, ``T < 1`` or non-finite entries.
+    """
+    if x0.dim() < 1 or U0.dim() < 2:
+        raise ValueError(
+            f"x0 must be (..., n) and U0 (..., T, m), got {tuple(x0.shape)} and {tuple(U0.shape)}"
+        )
+    if x0.shape[:-1] != U0.shape[:-2]:
+        raise ValueError(
+            f"batch dims of x0 {tuple(x0.shape[:-1])} and U0 {tuple(U0.shape[:-2])} must match"
+        )
+    if U0.shape[-2] < 1:
+        raise ValueError("U0 must have a horizon T >= 1")
+    if not torch.isfinite(x0).all():
+        raise ValueError("x0 must be finite")
+    if not torch.isfinite(U0).all():
+        raise ValueError("U0 must be finite")
+
+
+def _initial_trajectory(
+    dynamics: Dynamics, cost: StepCost, final_cost: FinalCost | None, x0: Tensor, U: Tensor,
+    X0: Tensor | None,
+) -> tuple[Tensor, Tensor | None]:
+    """The nominal the first iteration linearises around, and its cost.
+
+    Args:
+        dynamics, cost, final_cost: as in :func:`ilqr`.
+        x0: ``(..., n)`` initial states.
+        U: ``(..., T, m)`` initial actions, already clipped into the bounds.
+        X0: ``(..., T+1, n)`` given nominal states (real-time iteration), or None.
+
+    Returns:
+        Without ``X0``: the rollout ``X (..., T+1, n)`` of ``U`` from ``x0`` and its validated cost
+        ``J (...)``. With ``X0``: ``X0`` (detached, in ``x0``'s dtype and device) and None, as its
+        reference cost comes from the first iteration's rollout of the step size 0.
+
+    Raises:
+        ValueError: for a misshapen or non-finite ``X0`` or an invalid initial cost.
+    """
+    batch, n = x0.shape[:-1], x0.shape[-1]
+    if X0 is None:
+        with torch.no_grad():
+            X = rollout(dynamics, x0.detach(), U)
+            return X, _checked_cost(cost, final_cost, X, U, n, batch)
+    if X0.shape != (*batch, U.shape[-2] + 1, n):
+        want = (*batch, U.shape[-2] + 1, n)
+        raise ValueError(f"X0 must be (..., T+1, n) = {want}, got {tuple(X0.shape)}")
+    if not torch.isfinite(X0).all():
+        raise ValueError("X0 must be finite")
+    return X0.detach().to(x0), None
+
+
+def _reference_rollout(
+    dynamics: Dynamics, cost: StepCost, final_cost: FinalCost | None, x0: Tensor, X: Tensor, U: Tensor,
+    bw: _Backward, alphas: Tensor, lo: Tensor | None, hi: Tensor | None,
+) -> tuple[Tensor, Tensor, Tensor, _Rollouts]:
+    """Real-time iteration's first forward pass: the step sizes and the reference ``a = 0`` at once.
+
+    Args:
+        dynamics, cost, final_cost: as in :func:`ilqr`.
+        x0: ``(..., n)`` initial states.
+        X: ``(..., T+1, n)`` the given nominal ``X0``.
+        U: ``(..., T, m)`` its actions.
+        bw: the backward pass around ``(X, U)``.
+        alphas: ``(A,)`` step sizes.
+        lo, hi: ``(m,)`` control bounds or None.
+
+    Returns:
+        The reference ``X (..., T+1, n)``, ``U (..., T, m)`` (the nominal's feedback law rolled
+        out from ``x0``), its validated cost ``J (...)``, and the ``A`` step sizes' rollouts.
+    """
+    with torch.no_grad():
+        Xa, Ua, Ja = _forward(dynamics, cost, final_cost, x0.detach(), X, U, bw.K, bw.k,
+                              torch.cat((alphas, alphas.new_zeros(1))), lo, hi)
+    J = _checked_cost(None, None, Xa[-1], Ua[-1], x0.shape[-1], x0.shape[:-1], Ja[-1])
+    return Xa[-1], Ua[-1], J, _Rollouts(Xa[:-1], Ua[:-1], Ja[:-1])
+
+
+def _small_expected_improvement(bw: _Backward, J: Tensor, active: Tensor, tol: float) -> Tensor:
+    """``(...)`` bool: active problems whose expected improvement is below ``tol`` times the cost.
+
+    Such a problem is already at a (local) optimum: it has converged. ``J`` and ``active`` are
+    ``(...)``.
+    """
+    return (-(bw.dV1 + bw.dV2) <= tol * J.abs().clamp_min(1e-12)) & bw.ok & active
+
+
+class _Step(NamedTuple):
+    """The line search's choice per problem (the first step size's where none is accepted)."""
+
+    X: Tensor
+    """``(..., T+1, n)`` states of the chosen step size."""
+    U: Tensor
+    """``(..., T, m)`` its actions."""
+    J: Tensor
+    """``(...)`` its cost."""
+    accepted: Tensor
+    """``(...)`` bool: some step size was accepted."""
+
+
+def _line_search(
+    J: Tensor, trials: _Rollouts, bw: _Backward, alphas: Tensor, active: Tensor, min_ratio: float
+) -> _Step:
+    """Picks per problem the first step size whose actual improvement is close to the expected one.
+
+    A step size ``a`` is accepted when its cost is finite, the expected improvement
+    ``-(a dV1 + a^2 dV2)`` is positive and the ratio of actual to expected improvement exceeds
+    ``min_ratio``, for active problems with a valid backward pass only.
+
+    Args:
+        J: ``(...)`` the current costs.
+        trials: the ``A`` rolled-out step sizes, ``X (A, ..., T+1, n)`` etc.
+        bw: the backward pass the trials came from.
+        alphas: ``(A,)`` step sizes in the order tried (the defaults: largest first).
+        active: ``(...)`` bool, problems neither converged nor stopped.
+        min_ratio: the acceptance threshold on actual / expected improvement.
+
+    Returns:
+        The chosen trajectories (index 0's where none is accepted) and which problems accepted one.
+    """
+    batch = J.shape
+    a = alphas.view(-1, *([1] * len(batch)))
+    expected = -(a * bw.dV1 + a**2 * bw.dV2)
+    ratio = (J - trials.J) / expected.clamp_min(1e-300)
+    accept = (ratio > min_ratio) & torch.isfinite(trials.J) & (expected > 0) & bw.ok & active
+    first = torch.argmax(accept.to(torch.int8), dim=0)  # the first accepted step size
+    pick = first.view(1, *batch)
+    state_shape, action_shape = trials.X.shape[1:], trials.U.shape[1:]
+    return _Step(
+        X=torch.gather(trials.X, 0, pick.view(1, *batch, 1, 1).expand(1, *state_shape))[0],
+        U=torch.gather(trials.U, 0, pick.view(1, *batch, 1, 1).expand(1, *action_shape))[0],
+        J=torch.gather(trials.J, 0, pick)[0],
+        accepted=accept.any(dim=0),
+    )
+
+
+def _take_step(
+    X: Tensor, U: Tensor, J: Tensor, step: _Step, tol: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Moves the problems that accepted a step to it.
+
+    Args:
+        X: ``(..., T+1, n)`` current states.
+        U: ``(..., T, m)`` current actions.
+        J: ``(...)`` current costs.
+        step: the line search's choice.
+        tol: relative cost change below which an accepted step means convergence.
+
+    Returns:
+        The new ``X``, ``U``, ``J`` and ``(...)`` bool: converged by a small relative cost change.
+    """
+    upd = step.accepted
+    rel = (J - step.J).abs() / J.abs().clamp_min(1e-12)
+    X = torch.where(upd[..., None, None], step.X, X)
+    U = torch.where(upd[..., None, None], step.U, U)
+    return X, U, torch.where(upd, step.J, J), upd & (rel < tol)
+
+
+def _update_regularisation(
+    mu: Tensor, delta: Tensor, accepted: Tensor, failed: Tensor, config: ILQRConfig
+) -> tuple[Tensor, Tensor]:
+    """Tassa et al.'s schedule: ``mu`` down after an accepted step, up after a failed iteration.
+
+    Args:
+        mu: ``(...)`` regularisation of ``Q_uu``.
+        delta: ``(...)`` its current factor (grows with consecutive failures).
+        accepted: ``(...)`` bool, problems that accepted a step.
+        failed: ``(...)`` bool, active problems that accepted none.
+        config: ``delta0``, ``mu_min``.
+
+    Returns:
+        The new ``mu (...)`` and ``delta (...)``.
+    """
+    d0 = config.delta0
+    delta = torch.where(accepted, torch.clamp(delta / d0, max=1.0 / d0), delta)
+    mu = torch.where(accepted, mu * delta, mu)
+    mu = torch.where(accepted & (mu < config.mu_min), torch.zeros_like(mu), mu)
+    delta = torch.where(failed, torch.clamp(delta * d0, min=d0), delta)
+    mu = torch.where(failed, torch.clamp(mu * delta, min=config.mu_min), mu)
+    return mu, delta
 
 
 def ilqr(
@@ -362,12 +593,11 @@ def ilqr(
     repeated tail), and the new state enters as the deviation ``x0 - X0[0]`` through the feedback
     gains (the initial-value embedding of real-time iteration schemes). Overwriting ``X0[0]`` with
     ``x0`` instead would put a defect between the first two states that the backward pass, which
-    assumes a consistent nominal, cannot see (with fixed learned swing-up models that version's
-    closed-loop returns were lower: -746 against -734, -1234 against -1185). The line search
-    also rolls out the step size 0 (the nominal's feedback law
-    ``u = U0 + K (x - X0)`` from ``x0``), a trajectory of the model from ``x0`` that serves as the
-    reference cost; a step is accepted against it exactly as in the other iterations, and the
-    reference is kept when none is.
+    assumes a consistent nominal, cannot see (it also controlled worse with learned swing-up
+    models: ``results/mbrl/README.md``, History). The line search also rolls out the step size 0
+    (the nominal's feedback law ``u = U0 + K (x - X0)`` from ``x0``), a trajectory of the model
+    from ``x0`` that serves as the reference cost; a step is accepted against it exactly as in the
+    other iterations, and the reference is kept when none is.
 
     Args:
         dynamics: batched differentiable ``(..., n), (..., m) -> (..., n)`` (the true model, or a
@@ -390,42 +620,17 @@ def ilqr(
     Raises:
         ValueError: for mismatched shapes, non-finite inputs, or a non-finite initial cost.
     """
-    if x0.dim() < 1 or U0.dim() < 2:
-        raise ValueError(
-            f"x0 must be (..., n) and U0 (..., T, m), got {tuple(x0.shape)} and {tuple(U0.shape)}"
-        )
-    if x0.shape[:-1] != U0.shape[:-2]:
-        raise ValueError(
-            f"batch dims of x0 {tuple(x0.shape[:-1])} and U0 {tuple(U0.shape[:-2])} must match"
-        )
-    if U0.shape[-2] < 1:
-        raise ValueError("U0 must have a horizon T >= 1")
-    if not torch.isfinite(x0).all():
-        raise ValueError("x0 must be finite")
-    if not torch.isfinite(U0).all():
-        raise ValueError("U0 must be finite")
-    m = U0.shape[-1]
-    lo, hi = _bounds(config, m, U0)
+    _check_problem(x0, U0)
     batch = x0.shape[:-1]
+    lo, hi = _bounds(config, U0.shape[-1], U0)
     U = _clip(U0.detach(), lo, hi)
-    n = x0.shape[-1]
     alphas = torch.tensor(config.alphas, dtype=U.dtype, device=U.device)
-    if X0 is None:
-        with torch.no_grad():
-            X = rollout(dynamics, x0.detach(), U)
-            J = _checked_cost(cost, final_cost, X, U, n, batch)
-    else:
-        if X0.shape != (*batch, U.shape[-2] + 1, n):
-            want = (*batch, U.shape[-2] + 1, n)
-            raise ValueError(f"X0 must be (..., T+1, n) = {want}, got {tuple(X0.shape)}")
-        if not torch.isfinite(X0).all():
-            raise ValueError("X0 must be finite")
-        X = X0.detach().to(x0)
+    X, J = _initial_trajectory(dynamics, cost, final_cost, x0, U, X0)
     mu = torch.full(batch, config.mu_init, dtype=U.dtype, device=U.device)
     delta = torch.ones(batch, dtype=U.dtype, device=U.device)
     converged = torch.zeros(batch, dtype=torch.bool, device=U.device)
     stopped = torch.zeros_like(converged)
-    history: list[Tensor] = [] if X0 is not None else [J.clone()]
+    history: list[Tensor] = [] if J is None else [J.clone()]
     bw: _Backward | None = None
     fresh = False  # whether bw belongs to the current (X, U)
     iterations = 0
@@ -434,54 +639,28 @@ def ilqr(
         active = ~(converged | stopped)
         bw = _backward(dynamics, cost, final_cost, X, U, mu, lo, hi, config)
         fresh = True
-        if not history:  # real-time iteration: the reference is the step size 0, rolled out too
-            with torch.no_grad():
-                Xa, Ua, Ja = _forward(dynamics, cost, final_cost, x0.detach(), X, U, bw.K, bw.k,
-                                      torch.cat((alphas, alphas.new_zeros(1))), lo, hi)
-            J = _checked_cost(None, None, Xa[-1], Ua[-1], n, batch, Ja[-1])
-            X, U, Xa, Ua, Ja = Xa[-1], Ua[-1], Xa[:-1], Ua[:-1], Ja[:-1]
+        if J is None:  # real-time iteration: the reference is the step size 0, rolled out too
+            X, U, J, trials = _reference_rollout(dynamics, cost, final_cost, x0, X, U, bw, alphas, lo, hi)
             history.append(J.clone())
             fresh = False  # the gains belong to X0, no longer the current trajectory
-        # expected improvement tiny: already at a (local) optimum
-        small = (-(bw.dV1 + bw.dV2) <= config.tol * J.abs().clamp_min(1e-12)) & bw.ok & active
+        else:
+            with torch.no_grad():
+                trials = _forward(dynamics, cost, final_cost, x0.detach(), X, U, bw.K, bw.k, alphas, lo, hi)
+        small = _small_expected_improvement(bw, J, active, config.tol)
         converged = converged | small
         active = active & ~small
-        if it > 1 or X0 is None:
-            with torch.no_grad():
-                Xa, Ua, Ja = _forward(dynamics, cost, final_cost, x0.detach(), X, U, bw.K, bw.k, alphas,
-                                      lo, hi)
-        a = alphas.view(-1, *([1] * len(batch)))
-        expected = -(a * bw.dV1 + a**2 * bw.dV2)
-        ratio = (J - Ja) / expected.clamp_min(1e-300)
-        accept = (ratio > config.min_ratio) & torch.isfinite(Ja) & (expected > 0) & bw.ok & active
-        any_acc = accept.any(dim=0)
-        first = torch.argmax(accept.to(torch.int8), dim=0)
-        pick = first.view(1, *batch)
-        Jn = torch.gather(Ja, 0, pick)[0]
-        Xn = torch.gather(Xa, 0, pick.view(1, *batch, 1, 1).expand(1, *X.shape))[0]
-        Un = torch.gather(Ua, 0, pick.view(1, *batch, 1, 1).expand(1, *U.shape))[0]
-        upd = any_acc
-        rel = (J - Jn).abs() / J.abs().clamp_min(1e-12)
-        X = torch.where(upd[..., None, None], Xn, X)
-        U = torch.where(upd[..., None, None], Un, U)
-        newly = upd & (rel < config.tol)
-        J = torch.where(upd, Jn, J)
-        if bool(upd.any()):
+        step = _line_search(J, trials, bw, alphas, active, config.min_ratio)
+        X, U, J, newly = _take_step(X, U, J, step, config.tol)
+        if bool(step.accepted.any()):
             fresh = False
-        # regularisation schedule (Tassa et al.): down after success, up after failure
-        fail = active & ~upd
-        d0 = config.delta0
-        delta = torch.where(upd, torch.clamp(delta / d0, max=1.0 / d0), delta)
-        mu = torch.where(upd, mu * delta, mu)
-        mu = torch.where(upd & (mu < config.mu_min), torch.zeros_like(mu), mu)
-        delta = torch.where(fail, torch.clamp(delta * d0, min=d0), delta)
-        mu = torch.where(fail, torch.clamp(mu * delta, min=config.mu_min), mu)
-        stopped = stopped | (fail & (mu > config.mu_max))
+        failed = active & ~step.accepted
+        mu, delta = _update_regularisation(mu, delta, step.accepted, failed, config)
+        stopped = stopped | (failed & (mu > config.mu_max))
         converged = converged | newly
         history.append(J.clone())
         if bool((converged | stopped).all()):
             break
-    assert bw is not None
+    assert bw is not None and J is not None
     if config.final_gains and not fresh:
         bw = _backward(dynamics, cost, final_cost, X, U, mu, lo, hi, config)
     return PlanResult(

@@ -28,7 +28,6 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-import scipy.linalg
 import torch
 from torch import Tensor
 
@@ -214,6 +213,184 @@ def _system(
 
 
 # ----------------------------------------------------------------------------------------------
+# the finite-horizon recursion
+
+
+class _Problem(NamedTuple):
+    """The arguments of :func:`finite_horizon_lqr`, validated, in one dtype and on one device.
+
+    Every per-step tensor has a time dim of size ``T`` or 1 (dim -3 of matrices, -2 of vectors);
+    the batch dims are as given and broadcast to ``batch``.
+    """
+
+    A: Tensor
+    """``(..., T or 1, n, n)``."""
+    B: Tensor
+    """``(..., T or 1, n, m)``."""
+    c: Tensor
+    """``(..., T or 1, n)``."""
+    Q: Tensor
+    """``(..., T or 1, n, n)``, symmetrised."""
+    R: Tensor
+    """``(..., T or 1, m, m)``, symmetrised and positive definite."""
+    N: Tensor
+    """``(..., T or 1, n, m)``."""
+    q: Tensor
+    """``(..., T or 1, n)``."""
+    r: Tensor
+    """``(..., T or 1, m)``."""
+    Qf: Tensor
+    """``(..., n, n)``, symmetrised (batch dims only)."""
+    batch: torch.Size
+    """The broadcast batch dims ``...``."""
+
+    def at(self, t: int) -> tuple[Tensor, ...]:
+        """The stage ``t``'s ``A, B, c, Q, R, N, q, r``, each with the time dim dropped."""
+        return (_mat_at(self.A, t), _mat_at(self.B, t), _vec_at(self.c, t), _mat_at(self.Q, t),
+                _mat_at(self.R, t), _mat_at(self.N, t), _vec_at(self.q, t), _vec_at(self.r, t))
+
+
+def _finite_horizon_problem(
+    A: TensorLike, B: TensorLike, Q: TensorLike, R: TensorLike, T: int, c: TensorLike | None,
+    Qf: TensorLike | None, q: TensorLike | None, r: TensorLike | None, N: TensorLike | None,
+) -> _Problem:
+    """Validates and converts :func:`finite_horizon_lqr`'s arguments (same shapes, None for zero).
+
+    Raises:
+        ValueError: for the input errors of :func:`finite_horizon_lqr` (``H_uu`` is checked later).
+    """
+    dtype, device = _reference_dtype_device(A)
+    A_t, B_t, c_t = _system(A, B, c, T, "A", None, None, dtype, device)
+    n, m = A_t.shape[-1], B_t.shape[-1]
+    from_n, from_m = f" with n={n} from A", f" with m={m} from B"
+    from_nm = f" with n={n} from A, m={m} from B"
+    Q_t = _symmetric(_timed(Q, "Q", (n, n), T, from_n, dtype, device), "Q")
+    R_t = _symmetric(_timed(R, "R", (m, m), T, from_m, dtype, device), "R")
+    _check_positive_definite(R_t[0] if R_t.shape[:-2] == (1,) else R_t, "R")
+    zeros = torch.zeros((), dtype=dtype, device=device)
+    N_t = zeros.expand(1, n, m) if N is None else _timed(N, "N", (n, m), T, from_nm, dtype, device)
+    q_t = zeros.expand(1, n) if q is None else _timed(q, "q", (n,), T, from_n, dtype, device)
+    r_t = zeros.expand(1, m) if r is None else _timed(r, "r", (m,), T, from_m, dtype, device)
+    Qf_t = (
+        zeros.expand(n, n)
+        if Qf is None
+        else _symmetric(_timed(Qf, "Qf", (n, n), None, from_n, dtype, device), "Qf")
+    )
+    batch = _batch_shape(
+        {"A": (A_t, 3), "B": (B_t, 3), "Q": (Q_t, 3), "R": (R_t, 3), "N": (N_t, 3), "Qf": (Qf_t, 2),
+         "c": (c_t, 2), "q": (q_t, 2), "r": (r_t, 2)}
+    )
+    return _Problem(A_t, B_t, c_t, Q_t, R_t, N_t, q_t, r_t, Qf_t, batch)
+
+
+class _RiccatiStep(NamedTuple):
+    """One step of the backward recursion: the cost-to-go ``V_t`` and the policy at ``t``."""
+
+    P: Tensor
+    """``(..., n, n)`` quadratic term of ``V_t``."""
+    p: Tensor
+    """``(..., n)`` linear term of ``V_t``."""
+    s: Tensor
+    """``(...)`` constant term of ``V_t``."""
+    K: Tensor
+    """``(..., m, n)`` feedback gain ``K_t``."""
+    k: Tensor
+    """``(..., m)`` feed-forward term ``k_t``."""
+    info: Tensor
+    """``(...)`` int, the Cholesky factorisation's status of ``H_uu`` (> 0: not positive definite)."""
+
+
+def _riccati_step(
+    P: Tensor, p: Tensor, s: Tensor, A: Tensor, B: Tensor, c: Tensor, Q: Tensor, R: Tensor, N: Tensor,
+    q: Tensor, r: Tensor,
+) -> _RiccatiStep:
+    """From ``V_{t+1}`` to ``V_t`` and the optimal policy at ``t`` (equations: :func:`finite_horizon_lqr`).
+
+    Args:
+        P: ``(..., n, n)`` quadratic term of ``V_{t+1}``.
+        p: ``(..., n)`` its linear term.
+        s: ``(...)`` its constant term.
+        A: ``(..., n, n)`` stage ``t``'s state matrix.
+        B: ``(..., n, m)`` input matrix.
+        c: ``(..., n)`` drift.
+        Q: ``(..., n, n)`` state cost.
+        R: ``(..., m, m)`` action cost.
+        N: ``(..., n, m)`` cross cost.
+        q: ``(..., n)`` linear state cost.
+        r: ``(..., m)`` linear action cost.
+
+    Returns:
+        ``V_t``, ``K_t``, ``k_t`` and the status of ``H_uu``'s Cholesky factorisation (where it
+        failed, ``K_t`` and ``k_t`` are meaningless).
+    """
+    n = A.shape[-1]
+    PA, PB = P @ A, P @ B
+    g = _mv(P, c) + p
+    H_xx = Q + A.mT @ PA
+    H_uu = R + B.mT @ PB
+    H_ux = N.mT + B.mT @ PA
+    h_x = q + _mv(A.mT, g)
+    h_u = r + _mv(B.mT, g)
+    L, info = torch.linalg.cholesky_ex(0.5 * (H_uu + H_uu.mT))
+    # one solve for [K | k]: H_uu [K | k] = -[H_ux | h_u]
+    Kk = -torch.cholesky_solve(torch.cat([H_ux, h_u.unsqueeze(-1)], dim=-1), L)
+    K, k = Kk[..., :n], Kk[..., n]
+    s = s + (c * (_mv(P, c) + 2.0 * p)).sum(-1) + (h_u * k).sum(-1)
+    P = H_xx + H_ux.mT @ K
+    P = 0.5 * (P + P.mT)
+    p = h_x + _mv(H_ux.mT, k)
+    return _RiccatiStep(P, p, s, K, k, info)
+
+
+def _riccati_recursion(problem: _Problem, T: int) -> tuple[LQRResult, Tensor]:
+    """Runs :func:`_riccati_step` for ``t = T-1, ..., 0`` from ``P_T = Qf``, ``p_T = 0``, ``s_T = 0``.
+
+    Returns:
+        The stacked solution (valid only where nothing failed) and ``failed (T, ...)`` bool, whose
+        index ``i`` is step ``T-1-i``: ``H_uu`` was not positive definite there.
+    """
+    Qf, batch = problem.Qf, problem.batch
+    n = Qf.shape[-1]
+    zeros = torch.zeros((), dtype=Qf.dtype, device=Qf.device)
+    P = Qf.expand(*batch, n, n)
+    p = zeros.expand(*batch, n)
+    s = zeros.expand(batch)
+    Ps, ps, ss, Ks, ks, infos = [P], [p], [s], [], [], []
+    for t in reversed(range(T)):
+        P, p, s, K, k, info = _riccati_step(P, p, s, *problem.at(t))
+        Ps.append(P)
+        ps.append(p)
+        ss.append(s)
+        Ks.append(K)
+        ks.append(k)
+        infos.append(info)
+    result = LQRResult(
+        K=torch.stack(Ks[::-1], dim=-3),
+        k=torch.stack(ks[::-1], dim=-2),
+        P=torch.stack(Ps[::-1], dim=-3),
+        p=torch.stack(ps[::-1], dim=-2),
+        s=torch.stack(ss[::-1], dim=-1),
+    )
+    return result, torch.stack(infos) > 0
+
+
+def _check_H_uu(failed: Tensor, T: int) -> None:
+    """Raises at the latest step whose ``H_uu`` was not positive definite (``failed (T, ...)``, reversed).
+
+    Raises:
+        ValueError: naming the step and, for batched problems, the batch index.
+    """
+    if bool(failed.any()):
+        i, *where = (failed.nonzero()[0]).tolist()  # the latest step: earlier failures follow from it
+        at = f" (batch index {tuple(where)})" if where else ""
+        raise ValueError(
+            f"H_uu = R_t + B_t'P_{{t+1}}B_t is not positive definite at step t={T - 1 - i}{at}: the cost "
+            "is unbounded below in u. R must be positive definite, and Q, N, Qf such that every H_uu "
+            "stays positive definite (e.g. the joint stage cost [[Q, N], [N', R]] PSD and Qf PSD)"
+        )
+
+
+# ----------------------------------------------------------------------------------------------
 # solvers
 
 
@@ -273,72 +450,10 @@ def finite_horizon_lqr(
             (the problem is then unbounded below in ``u``).
     """
     T = _check_horizon(T)
-    dtype, device = _reference_dtype_device(A)
-    A_t, B_t, c_t = _system(A, B, c, T, "A", None, None, dtype, device)
-    n, m = A_t.shape[-1], B_t.shape[-1]
-    from_n, from_m = f" with n={n} from A", f" with m={m} from B"
-    from_nm = f" with n={n} from A, m={m} from B"
-    Q_t = _symmetric(_timed(Q, "Q", (n, n), T, from_n, dtype, device), "Q")
-    R_t = _symmetric(_timed(R, "R", (m, m), T, from_m, dtype, device), "R")
-    _check_positive_definite(R_t[0] if R_t.shape[:-2] == (1,) else R_t, "R")
-    zeros = torch.zeros((), dtype=dtype, device=device)
-    N_t = zeros.expand(1, n, m) if N is None else _timed(N, "N", (n, m), T, from_nm, dtype, device)
-    q_t = zeros.expand(1, n) if q is None else _timed(q, "q", (n,), T, from_n, dtype, device)
-    r_t = zeros.expand(1, m) if r is None else _timed(r, "r", (m,), T, from_m, dtype, device)
-    Qf_t = (
-        zeros.expand(n, n)
-        if Qf is None
-        else _symmetric(_timed(Qf, "Qf", (n, n), None, from_n, dtype, device), "Qf")
-    )
-    batch = _batch_shape(
-        {"A": (A_t, 3), "B": (B_t, 3), "Q": (Q_t, 3), "R": (R_t, 3), "N": (N_t, 3), "Qf": (Qf_t, 2),
-         "c": (c_t, 2), "q": (q_t, 2), "r": (r_t, 2)}
-    )
-
-    P = Qf_t.expand(*batch, n, n)
-    p = zeros.expand(*batch, n)
-    s = zeros.expand(batch)
-    Ps, ps, ss, Ks, ks, infos = [P], [p], [s], [], [], []
-    for t in reversed(range(T)):
-        At, Bt, ct = _mat_at(A_t, t), _mat_at(B_t, t), _vec_at(c_t, t)
-        PA, PB = P @ At, P @ Bt
-        g = _mv(P, ct) + p
-        H_xx = _mat_at(Q_t, t) + At.mT @ PA
-        H_uu = _mat_at(R_t, t) + Bt.mT @ PB
-        H_ux = _mat_at(N_t, t).mT + Bt.mT @ PA
-        h_x = _vec_at(q_t, t) + _mv(At.mT, g)
-        h_u = _vec_at(r_t, t) + _mv(Bt.mT, g)
-        L, info = torch.linalg.cholesky_ex(0.5 * (H_uu + H_uu.mT))
-        infos.append(info)
-        # one solve for [K | k]: H_uu [K | k] = -[H_ux | h_u]
-        Kk = -torch.cholesky_solve(torch.cat([H_ux, h_u.unsqueeze(-1)], dim=-1), L)
-        K, k = Kk[..., :n], Kk[..., n]
-        s = s + (ct * (_mv(P, ct) + 2.0 * p)).sum(-1) + (h_u * k).sum(-1)
-        P = H_xx + H_ux.mT @ K
-        P = 0.5 * (P + P.mT)
-        p = h_x + _mv(H_ux.mT, k)
-        Ps.append(P)
-        ps.append(p)
-        ss.append(s)
-        Ks.append(K)
-        ks.append(k)
-
-    failed = torch.stack(infos) > 0  # (T, *batch), index i is step T-1-i
-    if bool(failed.any()):
-        i, *where = (failed.nonzero()[0]).tolist()  # the latest step: earlier failures follow from it
-        at = f" (batch index {tuple(where)})" if where else ""
-        raise ValueError(
-            f"H_uu = R_t + B_t'P_{{t+1}}B_t is not positive definite at step t={T - 1 - i}{at}: the cost "
-            "is unbounded below in u. R must be positive definite, and Q, N, Qf such that every H_uu "
-            "stays positive definite (e.g. the joint stage cost [[Q, N], [N', R]] PSD and Qf PSD)"
-        )
-    return LQRResult(
-        K=torch.stack(Ks[::-1], dim=-3),
-        k=torch.stack(ks[::-1], dim=-2),
-        P=torch.stack(Ps[::-1], dim=-3),
-        p=torch.stack(ps[::-1], dim=-2),
-        s=torch.stack(ss[::-1], dim=-1),
-    )
+    problem = _finite_horizon_problem(A, B, Q, R, T, c, Qf, q, r, N)
+    result, failed = _riccati_recursion(problem, T)
+    _check_H_uu(failed, T)
+    return result
 
 
 def lqr_rollout(
@@ -438,6 +553,8 @@ def infinite_horizon_lqr(
             raise ValueError(f"{name} must have shape ({dims}) with {origin}, got {tuple(t.shape)}")
         tensors[name] = _symmetric(t, name) if name in ("Q", "R") else t
     _check_positive_definite(tensors["R"], "R")
+    import scipy.linalg  # here, not at the top: it costs ~0.35 s, and only the DARE needs it
+
     a, b, q, r, s = (tensors[name].numpy() for name in ("A", "B", "Q", "R", "N"))
     try:
         P = scipy.linalg.solve_discrete_are(a, b, q, r, s=s)

@@ -1,5 +1,5 @@
-# iLQR-MPC on the env's exact model. Horizon 50 (2.5 s) with 5 warm-started iterations per step:
-# measured on the swing-up, horizon 30 / 1 iteration returns about -630, 50 / 5 about -503.
+# iLQR-MPC on the env's exact model. Horizon 50 (2.5 s) with 5 warm-started iterations per step: on
+# the swing-up clearly better than horizon 30 / 1 iteration (results/oracle/README.md, History).
 default:
   horizon: 50
   max_iterations: 5

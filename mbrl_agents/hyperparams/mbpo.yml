@@ -2,8 +2,8 @@
 # 5 % real and 95 % model transitions. Model: an ensemble of 5 x 3 x 128 SiLU nets, refit (from
 # scratch, early-stopped) every 250 steps. Branching: 100 rollouts per env step, their length
 # growing linearly from 1 to 10 model steps between env steps 400 and 2,000 (MBPO's rollout
-# schedule; the pendulum models are accurate enough for 10-step branches: in a tuning run they
-# learned the swing-up much faster than 400 one-step rollouts, -531 vs -726 at 4,000 steps).
+# schedule; the pendulum models are accurate enough for 10-step branches, which learned the swing-up
+# much faster than 400 one-step rollouts: results/mbpo/README.md, History).
 # Measured with scripts/compare.py (results/mbpo/, 3 seeds, 4,000 steps); see its README.
 mbrl/PendulumSwingUp-v0: &pendulum
   n_timesteps: 4000

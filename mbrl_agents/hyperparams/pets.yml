@@ -1,5 +1,6 @@
 # PETS: probabilistic ensemble (5 x 3 x 64) + TS-infinity (5 particles) + iCEM.
-# 200 random steps, then the ensemble is refitted every 50 steps (also within episodes).
+# 250 random steps (learning_starts 200, see below), then the ensemble is refitted every 50 steps
+# (also within episodes).
 default:
   horizon: 30
   population: 100
@@ -8,14 +9,12 @@ default:
   learning_starts: 200
   refit_every: 50
 mbrl/PendulumSwingUp-v0:
-  # the swing-up needs a longer look-ahead: iCEM on the true model returns -644 with horizon 30
-  # (score 0.9 needs -646) and -532 with horizon 40 (population 200, 3 iterations)
-  # learning_starts 100: SB3 first fits at the first multiple of refit_every above it, so 200 meant
-  # 250 random steps; with them the eval at 600 steps returned -1075.6, -540.6, -661.2 (seeds 0-2),
-  # with 150 random steps -541.8, -536.4, -535.3 (the iLQR agent showed the same)
-  horizon: 40
+  # The runs behind these settings: results/mbrl/README.md, History.
+  horizon: 40  # the swing-up needs the look-ahead: with 30 even the true model falls short of score 0.9
   population: 150
   iterations: 3
   particles: 5
+  # SB3 fits first at the first multiple of refit_every above learning_starts: 100 gives 150 random
+  # steps; 200 gave 250, and a model that learned the top too late for one seed in three
   learning_starts: 100
   refit_every: 50

@@ -259,6 +259,54 @@ class MeanDynamics:
         return A.reshape(*batch, n, n), B.reshape(*batch, n, self.m)
 
 
+class _Training(NamedTuple):
+    """What :meth:`GaussianEnsemble._train` reports."""
+
+    train_loss: float
+    """The last epoch's mean per-member loss (normalised NLL without the constant)."""
+    epochs: int
+    """Epochs run."""
+    best_mse: Tensor
+    """``(E,)`` each member's best held-out MSE (normalised targets), on the CPU."""
+
+
+class _BestWeights:
+    """Early stopping's memory: each member's best held-out MSE and a copy of the weights that reached it.
+
+    Args:
+        net: the ensemble network, at its initial weights.
+        mse: ``(E,)`` their held-out MSE.
+    """
+
+    def __init__(self, net: _EnsembleMLP, mse: Tensor) -> None:
+        self.mse = mse
+        self.params = [p.detach().clone() for p in net.parameters()]
+        self.bad_epochs = 0
+
+    def update(self, net: _EnsembleMLP, mse: Tensor, patience: int) -> bool:
+        """Records the members whose held-out MSE ``mse (E,)`` improved by over 0.1 %.
+
+        Returns:
+            Whether to stop: no member has improved in ``patience`` epochs.
+        """
+        improved = mse < self.mse * (1 - 1e-3)
+        if bool(improved.any()):
+            self.bad_epochs = 0
+            self.mse = torch.where(improved, mse, self.mse)
+            with torch.no_grad():
+                for b, p in zip(self.params, net.parameters(), strict=True):
+                    b[improved] = p[improved]
+            return False
+        self.bad_epochs += 1
+        return self.bad_epochs >= patience
+
+    def restore(self, net: _EnsembleMLP) -> None:
+        """Sets every member of ``net`` to its best weights."""
+        with torch.no_grad():
+            for b, p in zip(self.params, net.parameters(), strict=True):
+                p.copy_(b)
+
+
 class GaussianEnsemble:
     """PETS' probabilistic ensemble as a :class:`~mbrl_agents.models.base.ForwardModel`.
 
@@ -318,6 +366,29 @@ class GaussianEnsemble:
             DataError: if the state/action dims differ from the model's, or the data are too few
                 for a held-out split (at least one held-out and two training transitions).
         """
+        d64, train, held, g = self._split(data)
+        Z, Y = self._network_io(train)
+        Zh, Yh = self._network_io(held)
+        self.net = self._build()
+        opt = self._optimizer()
+        members = self._member_indices(len(train), g)
+        training = self._train(torch.cat((Z, Y), dim=-1), Z.shape[-1], Zh, Yh, members, opt, g)
+        self._select_elites(training.best_mse)
+        self.fitted = True
+        if self.config.recalibrate:
+            self._recalibrate(held)
+        return self._metrics(held, Zh, Yh, d64, training.train_loss, training.epochs, len(train))
+
+    def _split(self, data: Transitions) -> tuple[Transitions, Transitions, Transitions, torch.Generator]:
+        """Checks ``data``, fits the transform on all of it and splits off the held-out part.
+
+        Returns:
+            ``data`` in float64, its training and held-out parts, and the generator (seeded
+            ``seed + 1``) that drew the split and goes on to draw the bootstrap and the shuffles.
+
+        Raises:
+            DataError: as :meth:`fit`.
+        """
         c = self.config
         if data.state_dim != self.n or data.action_dim != self.m:
             raise DataError(f"data have n = {data.state_dim}, m = {data.action_dim}; the model was built "
@@ -332,67 +403,83 @@ class GaussianEnsemble:
         self.transform.fit(d64)
         g = torch.Generator().manual_seed(c.seed + 1)
         train, held = d64.split(c.holdout_fraction, generator=g)
-        dev, f32 = self.device, torch.float32
-        Z = self.transform.inputs(train.obs, train.act).to(dev, f32)  # (N_t, d)
-        Y = self.transform.targets(train.obs, train.next_obs).to(dev, f32)  # (N_t, n)
-        Zh = self.transform.inputs(held.obs, held.act).to(dev, f32)
-        Yh = self.transform.targets(held.obs, held.next_obs).to(dev, f32)
+        return d64, train, held, g
 
-        self.net = self._build()
-        net, E, Nt = self.net, c.members, len(train)
+    def _network_io(self, part: Transitions) -> tuple[Tensor, Tensor]:
+        """Normalised float32 inputs ``Z (N, d)`` and delta targets ``Y (N, n)`` on the network's device."""
+        Z = self.transform.inputs(part.obs, part.act).to(self.device, torch.float32)
+        Y = self.transform.targets(part.obs, part.next_obs).to(self.device, torch.float32)
+        return Z, Y
+
+    def _optimizer(self) -> torch.optim.Adam:
+        """Adam on the current network, weight decay on the layer weights only."""
+        c, net = self.config, self.net
         decay = list(net.weights)
         other = list(net.biases) + [net.max_logvar, net.min_logvar]
         # fused: one kernel for all parameters' updates (CPU and CUDA), not a loop over tensors
-        opt = torch.optim.Adam([{"params": decay, "weight_decay": c.weight_decay},
-                                {"params": other, "weight_decay": 0.0}], lr=c.learning_rate, fused=True)
-        if c.bootstrap:
-            base = torch.randint(Nt, (E, Nt), generator=g)
+        return torch.optim.Adam([{"params": decay, "weight_decay": c.weight_decay},
+                                 {"params": other, "weight_decay": 0.0}], lr=c.learning_rate, fused=True)
+
+    def _member_indices(self, n_train: int, g: torch.Generator) -> Tensor:
+        """``(E, N_t)`` training indices per member: a bootstrap resample each, or all of them."""
+        E = self.config.members
+        if self.config.bootstrap:
+            base = torch.randint(n_train, (E, n_train), generator=g)
         else:
-            base = torch.arange(Nt).expand(E, Nt)
-        base = base.to(dev)
-        ZY, d = torch.cat((Z, Y), dim=-1), Z.shape[-1]
-        best_mse = self._holdout_mse(Zh, Yh)
-        best = [p.detach().clone() for p in net.parameters()]
-        bad_epochs, epochs_run, train_loss = 0, 0, float("nan")
+            base = torch.arange(n_train).expand(E, n_train)
+        return base.to(self.device)
+
+    def _train(self, ZY: Tensor, d: int, Zh: Tensor, Yh: Tensor, members: Tensor, opt: torch.optim.Adam,
+               g: torch.Generator) -> _Training:
+        """Epochs until ``epochs`` or early stopping; leaves each member at its best held-out weights.
+
+        Args:
+            ZY: ``(N_t, d + n)`` training inputs and targets side by side (one gather per batch).
+            d: the input width.
+            Zh: ``(N_h, d)`` held-out inputs.
+            Yh: ``(N_h, n)`` held-out targets.
+            members: ``(E, N_t)`` each member's training indices (:meth:`_member_indices`).
+            opt: the optimiser of ``self.net``.
+            g: the generator of the per-epoch shuffles.
+        """
+        c, net = self.config, self.net
+        best = _BestWeights(net, self._holdout_mse(Zh, Yh))
+        epochs_run, train_loss = 0, float("nan")
         for _epoch in range(c.epochs):
-            perm = torch.argsort(torch.rand(E, Nt, generator=g), dim=1).to(dev)
-            idx = base.gather(1, perm)
-            total, steps = torch.zeros((), device=dev), 0
-            net.train()
-            for s in range(0, Nt, c.batch_size):
-                zy = ZY[idx[:, s:s + c.batch_size]]  # (E, b, d + n): inputs and targets in one gather
-                mu, logvar = net(zy[..., :d])
-                nll = _gaussian_nll(mu, logvar, zy[..., d:])  # (E,)
-                loss = nll.sum() + 0.01 * (net.max_logvar.sum() - net.min_logvar.sum())
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                total += nll.detach().mean()
-                steps += 1
-            train_loss = float(total) / steps
+            perm = torch.argsort(torch.rand(members.shape, generator=g), dim=1).to(self.device)
+            train_loss = self._train_epoch(ZY, d, members.gather(1, perm), opt)
             epochs_run += 1
-            mse = self._holdout_mse(Zh, Yh)
-            improved = mse < best_mse * (1 - 1e-3)
-            if bool(improved.any()):
-                bad_epochs = 0
-                best_mse = torch.where(improved, mse, best_mse)
-                with torch.no_grad():
-                    for b, p in zip(best, net.parameters(), strict=True):
-                        b[improved] = p[improved]
-            else:
-                bad_epochs += 1
-                if bad_epochs >= c.patience:
-                    break
-        with torch.no_grad():
-            for b, p in zip(best, net.parameters(), strict=True):
-                p.copy_(b)
+            if best.update(net, self._holdout_mse(Zh, Yh), c.patience):
+                break
+        best.restore(net)
         net.eval()
-        n_el = c.num_elites or E
+        return _Training(train_loss, epochs_run, best.mse)
+
+    def _train_epoch(self, ZY: Tensor, d: int, idx: Tensor, opt: torch.optim.Adam) -> float:
+        """One pass of every member over its indices ``idx (E, N_t)``, in batches of ``batch_size``.
+
+        Returns:
+            The epoch's mean per-member loss (normalised NLL without the constant).
+        """
+        net, batch_size = self.net, self.config.batch_size
+        total, steps = torch.zeros((), device=self.device), 0
+        net.train()
+        for s in range(0, idx.shape[1], batch_size):
+            zy = ZY[idx[:, s:s + batch_size]]  # (E, b, d + n): inputs and targets in one gather
+            mu, logvar = net(zy[..., :d])
+            nll = _gaussian_nll(mu, logvar, zy[..., d:])  # (E,)
+            loss = nll.sum() + 0.01 * (net.max_logvar.sum() - net.min_logvar.sum())
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += nll.detach().mean()
+            steps += 1
+        return float(total) / steps
+
+    def _select_elites(self, best_mse: Tensor) -> None:
+        """Keeps the ``num_elites`` members of lowest held-out MSE ``best_mse (E,)`` (sorted indices)."""
+        n_el = self.config.num_elites or self.config.members
         self.elites = torch.argsort(best_mse.cpu())[:n_el].sort().values
-        self.fitted = True
-        if c.recalibrate:
-            self._recalibrate(held)
-        return self._metrics(held, Zh, Yh, d64, train_loss, epochs_run, len(train))
 
     @torch.no_grad()
     def _recalibrate(self, held: Transitions) -> None:
@@ -416,12 +503,29 @@ class GaussianEnsemble:
 
     @torch.no_grad()
     def _holdout_mse(self, Zh: Tensor, Yh: Tensor) -> Tensor:
+        """``(E,)`` held-out MSE of every member (normalised targets), on the CPU.
+
+        Args:
+            Zh: ``(N_h, d)`` held-out inputs.
+            Yh: ``(N_h, n)`` held-out targets.
+        """
         mu, _ = self.net(Zh.expand(self.members, *Zh.shape))
         return (mu - Yh).pow(2).mean(dim=(1, 2)).cpu()
 
     @torch.no_grad()
     def _metrics(self, held: Transitions, Zh: Tensor, Yh: Tensor, data: Transitions, train_loss: float,
                  epochs: int, n_train: int) -> dict[str, float]:
+        """:meth:`fit`'s metrics (see there) on the held-out part ``held``.
+
+        Args:
+            held: the held-out transitions.
+            Zh: ``(N_h, d)`` their network inputs.
+            Yh: ``(N_h, n)`` their normalised targets.
+            data: all transitions (float64), for the stds the RMSEs are relative to.
+            train_loss: the last epoch's mean training loss.
+            epochs: epochs run.
+            n_train: training transitions.
+        """
         mu, logvar = self.net(Zh.expand(self.members, *Zh.shape))
         el = self.elites.to(self.device)
         mu, logvar = mu[el], logvar[el]
