@@ -9,7 +9,7 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
 from mbrl_agents.agents import MBPO, PETS
-from mbrl_agents.agents.base import resolve_threads, torch_threads
+from mbrl_agents.threads import resolve_threads, torch_threads
 
 TINY = {"ensemble": {"members": 2, "hidden": (16, 16), "epochs": 2}, "learning_starts": 20}
 SETTINGS: dict[str, tuple[type[Any], dict[str, Any]]] = {

@@ -1,4 +1,4 @@
-"""Smoke test of ``scripts/bench.py --quick``: every section runs and writes rows."""
+"""Smoke test of ``scripts/bench.py --quick``: every section runs and writes the rows it documents."""
 
 from __future__ import annotations
 
@@ -11,10 +11,12 @@ from pathlib import Path
 
 import pytest
 
+from mbrl_agents.bench.agents import AGENT_DECISIONS
+
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "bench.py"
 SECTIONS = ("envs", "ilqr_mpc", "ilqr_batch", "cem_mpc", "ilqr_scaling", "peers", "models_ensemble",
-            "models_gp")
+            "models_gp", "agents")
 
 
 @pytest.mark.slow
@@ -48,12 +50,38 @@ def test_bench_quick_writes_every_section(tmp_path: Path) -> None:
     for r in json.loads((tmp_path / "peers.json").read_text())["rows"]:
         assert "peer" in r and "status" in r
 
-    ens = {r["part"]: r for r in json.loads((tmp_path / "models_ensemble.json").read_text())["rows"]}
-    assert set(ens) == {"fit", "predict_members", "accuracy"}
-    assert ens["fit"]["fit_s"] > 0 and ens["fit"]["sequential_s"] > 0 and "meets_target" in ens["fit"]
+    ens_rows = json.loads((tmp_path / "models_ensemble.json").read_text())["rows"]
+    parts = ["fit", "fit_step", "fit", "fit_step", "predict_members", "accuracy"]
+    assert [r["part"] for r in ens_rows] == parts
+    assert [r["batch_size"] for r in ens_rows if r["part"] in ("fit", "fit_step")] == [256, 256, 32, 32]
+    ens = {r["part"]: r for r in ens_rows}
+    for r in ens_rows:
+        if r["part"] == "fit":
+            assert r["fit_s"] > 0 and r["sequential_s"] > 0 and "meets_target" in r
+        if r["part"] == "fit_step":
+            assert r["step_ms"] > 0 and math.isfinite(r["speedup_bound"])
     assert ens["predict_members"]["member_predictions_per_s"] > 0
     assert all(math.isfinite(ens["accuracy"][k]) for k in ("holdout_rmse_frac_angle", "rollout_rmse_angle"))
     gp = json.loads((tmp_path / "models_gp.json").read_text())["rows"]
     assert {r["part"] for r in gp} == {"fit", "moment_match", "trajectory_grad", "fit_vs_n"}
     assert {r["kind"] for r in gp if r["part"] == "fit_vs_n"} == {"exact", "sparse"}
     assert all(math.isfinite(r["grad_norm"]) for r in gp if r["part"] == "trajectory_grad")
+    traj = next(r for r in gp if r["part"] == "trajectory_grad")
+    assert traj["seconds"] > 0 and math.isfinite(traj["cost"]) and traj["cost"] > 0
+
+    agents = json.loads((tmp_path / "agents.json").read_text())["rows"]
+    assert [r["config"] for r in agents] == [c["config"] for c in AGENT_DECISIONS]
+    for r in agents:
+        assert r["median_ms"] > 0 and r["p90_ms"] >= r["median_ms"]
+        if r["agent"] == "pets":
+            assert r["flops_per_decision"] > 0 and r["fraction_of_peak"] > 0
+        else:
+            assert "meets_target" in r and "replan_median_ms" in r
+        # a figure not measured here says so in the row, and so does a ratio of unequal work
+        assert ("mbrl_lib_ms" in r) == ("mbrl_lib_ms_source" in r)
+        if "ours_default_speedup_vs_mbrl_lib" in r:
+            assert r["ours_default_speedup_note"].startswith("different amounts of work")
+            assert r["work_ratio_vs_ours_default"] > 0 and "same_sizes_speedup_note" in r
+
+    report = (tmp_path / "README.md").read_text()
+    assert all(f"**{name}**" in report for name in SECTIONS)

@@ -34,8 +34,7 @@ import pathlib
 import time
 import warnings
 import zipfile
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -58,6 +57,7 @@ from mbrl_agents.models.data import DataError, Transitions
 from mbrl_agents.models.reward import LearnedReward, RewardConfig, RewardFn, known_reward
 from mbrl_agents.models.termination import TerminationFn, known_termination
 from mbrl_agents.models.world_model import WorldModel
+from mbrl_agents.threads import ThreadScope, resolve_threads, torch_threads
 
 SelfLoad = TypeVar("SelfLoad", bound="SafeLoad")
 
@@ -174,72 +174,6 @@ def fit_and_log(fit: Callable[[Transitions], dict[str, float]], data: Transition
     for key, value in metrics.items():
         logger.record(f"model/{key}", value)
     return metrics
-
-
-# --------------------------------------------------------------------------------------------
-# threads
-# --------------------------------------------------------------------------------------------
-
-
-def resolve_threads(threads: int | str | None, device: torch.device) -> int | None:
-    """The torch thread count an agent runs with: ``"auto"`` is 1 on the CPU, untouched on a GPU.
-
-    Why 1: planning and small-model fits are sequences of small tensor ops, whose time is per-op
-    overhead; extra intra-op threads only add synchronisation (on 2 cores, a PETS decision took
-    110 ms with one thread and 140 ms with two).
-
-    Args:
-        threads: ``"auto"``, a positive count, or None (leave torch's setting alone).
-        device: the agent's device.
-
-    Raises:
-        ValueError: for anything else.
-    """
-    if threads is None:
-        return None
-    if threads == "auto":
-        return 1 if device.type == "cpu" else None
-    if isinstance(threads, str) or int(threads) < 1:
-        raise ValueError(f"threads must be 'auto', None or a count >= 1, got {threads!r}")
-    return int(threads)
-
-
-@contextmanager
-def torch_threads(count: int | None) -> Iterator[None]:
-    """Runs the block with ``count`` torch threads and restores the previous count (None: unchanged)."""
-    before = torch.get_num_threads()
-    if count is None or count == before:
-        yield
-        return
-    torch.set_num_threads(count)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
-class ThreadScope:
-    """Mixin of our algorithms: ``learn`` and ``predict`` run with :attr:`threads` torch threads.
-
-    The setting is scoped: the caller's thread count is restored afterwards, so the library
-    changes no global state (and nothing on import).
-    """
-
-    threads: int | str | None
-    device: torch.device
-
-    def _thread_count(self) -> int | None:
-        return resolve_threads(getattr(self, "threads", "auto"), self.device)
-
-    def learn(self, *args: Any, **kwargs: Any) -> Any:
-        """SB3's ``learn``, with the agent's thread setting."""
-        with torch_threads(self._thread_count()):
-            return super().learn(*args, **kwargs)  # type: ignore[misc]
-
-    def predict(self, *args: Any, **kwargs: Any) -> Any:
-        """SB3's ``predict``, with the agent's thread setting."""
-        with torch_threads(self._thread_count()):
-            return super().predict(*args, **kwargs)  # type: ignore[misc]
 
 
 # --------------------------------------------------------------------------------------------
@@ -575,7 +509,7 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
             ``refit_every * n_envs`` transitions.
         buffer_size: replay buffer capacity (transitions per env).
         threads: torch threads inside ``learn`` / ``predict`` (``"auto"``: 1 on the CPU, see
-            :func:`resolve_threads`; None: leave torch's setting); restored afterwards.
+            :func:`~mbrl_agents.threads.resolve_threads`; None: leave torch's setting); restored afterwards.
         tensorboard_log, verbose, device, seed: as in SB3.
         policy: the policy class (SB3's ``load`` passes it; leave it to the subclass).
     """
@@ -746,6 +680,6 @@ def _zip_data(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
     return data
 
 
-__all__ = ["MPCPolicy", "ModelBasedAlgorithm", "PlannerPolicy", "PlanningError", "SafeLoad", "ThreadScope",
+__all__ = ["MPCPolicy", "ModelBasedAlgorithm", "PlannerPolicy", "PlanningError", "SafeLoad",
            "buffer_transitions", "env_functions", "env_identity", "fit_and_log", "make_world_model",
-           "resolve_threads", "safe_load_objects", "spaces_spec", "torch_threads"]
+           "safe_load_objects", "spaces_spec"]

@@ -46,18 +46,17 @@ from torch import Tensor, nn
 from mbrl_agents.agents.base import (
     PlanningError,
     SafeLoad,
-    ThreadScope,
     buffer_transitions,
     env_identity,
     fit_and_log,
     make_world_model,
-    resolve_threads,
     spaces_spec,
 )
 from mbrl_agents.agents.forward_models import ensemble_config, ensemble_overrides
 from mbrl_agents.configs import plain
 from mbrl_agents.models.ensemble import EnsembleConfig, GaussianEnsemble
 from mbrl_agents.models.world_model import WorldModel
+from mbrl_agents.threads import ThreadScope, resolve_threads
 
 SelfMBPO = TypeVar("SelfMBPO", bound="MBPO")
 
@@ -266,7 +265,7 @@ class MBPO(SafeLoad, ThreadScope, SAC):
         policy: the SAC policy (``"MlpPolicy"`` or a ``SACPolicy`` subclass).
         threads: torch threads inside ``learn`` / ``predict`` (``"auto"``: 1 on the CPU; None:
             leave torch's setting), restored afterwards
-            (:func:`~mbrl_agents.agents.base.resolve_threads`).
+            (:func:`~mbrl_agents.threads.resolve_threads`).
         sac_kwargs: further keyword arguments of :class:`~stable_baselines3.SAC`
             (``target_update_interval``, ``use_sde``, ``replay_buffer_kwargs`` ...); ``n_steps``
             must stay 1 and ``optimize_memory_usage`` False (the ensemble fits on the buffer).
