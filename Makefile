@@ -17,7 +17,7 @@ $(STAMP): requirements.txt setup.cfg pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements.txt
-	$(PY) -m pip install --quiet -e ".[mujoco,dev]"
+	$(PY) -m pip install --quiet -e ".[mujoco,dev,compare,ray]"
 	$(PY) -m pip check
 	touch $(STAMP)
 

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 #: Files that ``scripts/compare.py report`` writes next to the summaries (not summaries themselves).
-REPORT_FILES = frozenset({"normalisation.json"})
+REPORT_FILES = frozenset({"normalisation.json", "sweep.json"})
 #: Prefixes of other scripts' reference files kept next to the summaries
 #: (``scripts/oracle_same_starts.py``).
 REFERENCE_PREFIXES = ("oracle_same_starts_",)
@@ -65,6 +65,35 @@ def _fmt_steps(steps: Sequence[int | None]) -> str:
     return ", ".join("never" if s is None else f"{s:,}" for s in steps)
 
 
+#: The model-free baselines (SB3's own agents) that speed-ups in env steps are measured against.
+MODEL_FREE = frozenset({"sac", "td3", "ppo"})
+
+
+def steps_to_threshold(runs: Sequence[Mapping[str, Any]], threshold: float) -> float:
+    """Median over seeds of the first evaluated step at or above ``threshold`` (inf for a seed that
+    never got there, so that the median is inf when half of the seeds never did)."""
+    steps = [first_crossing(r, threshold) for r in runs]
+    return float(np.median([np.inf if s is None else s for s in steps]))
+
+
+def speedups(summaries: Sequence[Mapping[str, Any]], thresholds: Mapping[str, float]
+             ) -> dict[tuple[str, str], float | None]:
+    """Per (algo, env): how many times fewer env steps it needed to reach the env's threshold than
+    the best model-free agent of the same env (median steps over seeds each; None where either
+    never reached it, or the env has no threshold or no model-free run)."""
+    grouped = group(summaries)
+    out: dict[tuple[str, str], float | None] = {}
+    for (algo, env), runs in grouped.items():
+        thr = thresholds.get(env)
+        baselines = [steps_to_threshold(r, thr) for (a, e), r in grouped.items()
+                     if e == env and a in MODEL_FREE] if thr is not None else []
+        best = min(baselines, default=np.inf)
+        mine = steps_to_threshold(runs, thr) if thr is not None else np.inf
+        reached = np.isfinite(best) and np.isfinite(mine) and mine > 0  # 0: an agent that does not learn
+        out[(algo, env)] = float(best / mine) if reached else None
+    return out
+
+
 def markdown_table(
     summaries: Sequence[Mapping[str, Any]], thresholds: Mapping[str, float] | None = None
 ) -> str:
@@ -78,10 +107,11 @@ def markdown_table(
         The table as Markdown text (ends with a newline).
     """
     thresholds = dict(thresholds or {})
+    speed = speedups(summaries, thresholds)
     lines = [
         "| algo | env | seeds | steps | final return, median (min … max) | "
-        "first step ≥ threshold, per seed | wall time / run |",
-        "|---|---|---|---|---|---|---|",
+        "first step ≥ threshold, per seed | speed-up in steps vs best model-free | wall time / run |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for (algo, env), runs in sorted(group(summaries).items()):
         finals = np.array([r["final_return_mean"] for r in runs])
@@ -91,10 +121,12 @@ def markdown_table(
             f"{thr:g}: " + _fmt_steps([first_crossing(r, thr) for r in runs]) if thr is not None else "–"
         )
         wall = np.median([r["wall_time_s"] for r in runs])
+        factor = speed[(algo, env)]
+        speed_up = "–" if factor is None else f"{factor:.1f}×"
         lines.append(
             f"| {algo} | `{env}` | {', '.join(str(r['seed']) for r in runs)} | "
             f"{', '.join(f'{s:,}' for s in steps)} | {np.median(finals):.1f} ({finals.min():.1f} … "
-            f"{finals.max():.1f}) | {crossing} | {wall:.0f} s |"
+            f"{finals.max():.1f}) | {crossing} | {speed_up} | {wall:.0f} s |"
         )
     return "\n".join(lines) + "\n"
 
@@ -154,6 +186,58 @@ def plot_curves(
     plt.close(fig)
 
 
+def _eval_matrix(runs: Sequence[Mapping[str, Any]]) -> tuple[list[int], np.ndarray]:
+    """The evaluation steps every run has, and the returns there ``(seeds, steps)``."""
+    common = sorted(set.intersection(*[{r["timesteps"] for r in s["eval"]} for s in runs]))
+    return common, np.array([[next(r["return_mean"] for r in s["eval"] if r["timesteps"] == t)
+                              for t in common] for s in runs])
+
+
+def plot_env(summaries: Sequence[Mapping[str, Any]], env: str, path: str | Path,
+             references: Mapping[str, Any] | None = None, threshold: float | None = None) -> Path:
+    """One env's figure: every algo's eval return against env steps on a log axis (median and
+    interquartile band over seeds), with the oracle and random references as lines.
+
+    Agents that do not learn (one evaluation at step 0) are drawn as references, not curves.
+
+    Returns:
+        ``path``.
+    """
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.5, 4.2))
+    ax = fig.add_subplot()
+    for (algo, e), runs in sorted(group(summaries).items()):
+        if e != env:
+            continue
+        steps, curves = _eval_matrix(runs)
+        learned = [i for i, t in enumerate(steps) if t > 0]
+        if not learned:
+            continue
+        x = [steps[i] for i in learned]
+        y = curves[:, learned]
+        style = "--" if algo in MODEL_FREE else "-"
+        line, = ax.plot(x, np.median(y, axis=0), style, marker="o", ms=3, label=f"{algo} ({len(runs)} seeds)")
+        ax.fill_between(x, np.percentile(y, 25, axis=0), np.percentile(y, 75, axis=0), alpha=0.2,
+                        color=line.get_color())
+    if references:
+        ax.axhline(references["oracle"], color="black", lw=1, label=f"oracle ({references['oracle_algo']})")
+        ax.axhline(references["random"], color="gray", lw=1, ls=":", label="random")
+    if threshold is not None:
+        ax.axhline(threshold, color="gray", lw=1, ls="--", label=f"threshold {threshold:g}")
+    ax.set_xscale("log")
+    ax.set_title(env)
+    ax.set_xlabel("env steps (log)")
+    ax.set_ylabel("eval return: median, IQR over seeds")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    return out
+
+
 def score_references(summaries: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
     """The ends of the normalised score per env, from ``random`` and ``*-oracle`` runs.
 
@@ -196,3 +280,21 @@ def replace_between_markers(text: str, name: str, body: str) -> str:
     if i < 0 or j < i:
         raise ValueError(f"markers {start} ... {end} not found")
     return text[: i + len(start)] + "\n" + body + text[j:]
+
+
+#: The heading of the hand-written part of a generated results README, kept on regeneration.
+HISTORY_HEADING = "## History"
+
+
+def keep_history(old: str | None, generated: str) -> str:
+    """``generated`` followed by the hand-written ``## History`` section of ``old``, if it has one.
+
+    Results READMEs are rewritten from the JSON summaries on every report; the history of earlier
+    settings below :data:`HISTORY_HEADING` is written by hand and survives that.
+    """
+    if old is None:
+        return generated
+    i = old.find(f"\n{HISTORY_HEADING}\n")
+    if i < 0:
+        return generated
+    return generated.rstrip("\n") + "\n" + old[i:]

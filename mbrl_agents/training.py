@@ -13,6 +13,7 @@ import dataclasses
 import difflib
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -41,6 +42,8 @@ from mbrl_agents.algos import (
     parse_overrides,
     resolve_hyperparams,
 )
+from mbrl_agents.checkpoint import CheckpointOnRollout, RecordResetRNG, has_checkpoint, load_checkpoint
+from mbrl_agents.configs import plain
 
 #: Budget when neither ``--total-timesteps`` nor the YAML's ``n_timesteps`` says one.
 FALLBACK_TIMESTEPS = 10_000
@@ -82,6 +85,12 @@ class TrainConfig:
     """0 quiet, 1 evaluation lines and the summary, 2 also SB3's training tables."""
     device: str = "auto"
     """Torch device for the algorithm (``auto`` picks CUDA when present)."""
+    checkpoint_dir: str | None = None
+    """Folder of the run's resumable checkpoint (:mod:`mbrl_agents.checkpoint`), or None for none."""
+    checkpoint_freq: int = 1_000
+    """Env steps between checkpoints (each at the next rollout start at an episode boundary)."""
+    resume: bool = False
+    """Continue from the checkpoint in ``checkpoint_dir`` when there is one (else start afresh)."""
 
     def __post_init__(self) -> None:
         if self.total_timesteps is not None and self.total_timesteps < 0:
@@ -92,6 +101,10 @@ class TrainConfig:
             raise ValueError(f"eval_freq must be >= 0, got {self.eval_freq}")
         if self.eval_episodes < 1:
             raise ValueError(f"eval_episodes must be >= 1, got {self.eval_episodes}")
+        if self.checkpoint_freq < 1:
+            raise ValueError(f"checkpoint_freq must be >= 1, got {self.checkpoint_freq}")
+        if self.resume and not self.checkpoint_dir:
+            raise ValueError("resume needs a checkpoint_dir")
 
 
 class ConfigError(ValueError):
@@ -176,7 +189,9 @@ def prepare(config: TrainConfig) -> PreparedRun:
     if total > 0 and not spec.learns:
         raise ConfigError(f"{spec.name} does not learn: use --total-timesteps 0 (evaluation only)")
     env_kwargs = dict(config.env_kwargs)
-    env = make_vec_env(config.env, n_envs=n_envs, seed=config.seed, env_kwargs=env_kwargs)
+    # RecordResetRNG: what a resumed run needs to replay each env's last reset exactly
+    env = make_vec_env(config.env, n_envs=n_envs, seed=config.seed, env_kwargs=env_kwargs,
+                       wrapper_class=RecordResetRNG)
     eval_env = make_vec_env(config.env, n_envs=1, seed=config.seed + EVAL_SEED_OFFSET,
                             env_kwargs=env_kwargs)
     common: dict[str, Any] = dict(
@@ -198,18 +213,7 @@ def prepare(config: TrainConfig) -> PreparedRun:
         "resolved_hyperparams": raw,
         "versions": _versions(),
     }
-    return PreparedRun(config, spec, model, eval_env, total, n_envs, _plain(resolved))
-
-
-def _plain(obj: Any) -> Any:
-    """Makes a structure YAML/JSON-safe (tuples to lists, mappings to dicts)."""
-    if isinstance(obj, Mapping):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    return obj
+    return PreparedRun(config, spec, model, eval_env, total, n_envs, plain(resolved))
 
 
 def _versions() -> dict[str, str]:
@@ -256,11 +260,23 @@ def train(config: TrainConfig) -> dict[str, Any]:
             warn=False,
             callback_after_eval=_PrintEval(config.verbose),
         )
-        if run.total_timesteps > 0:
+        callbacks: list[BaseCallback] = [save_cfg, eval_cb, _PrintEpisodes(config.verbose)]
+        resumed, last_checkpoint = False, 0
+        if config.resume and config.checkpoint_dir and has_checkpoint(config.checkpoint_dir):
+            model, extra = load_checkpoint(config.checkpoint_dir, model, run.eval_env, callbacks)
+            resumed, last_checkpoint = True, int(extra["last_checkpoint"])
+            if config.verbose:
+                print(f"resumed from {config.checkpoint_dir} at {model.num_timesteps} steps", flush=True)
+        if config.checkpoint_dir and run.total_timesteps > 0:
+            callbacks.append(CheckpointOnRollout(config.checkpoint_dir, config.checkpoint_freq, run.eval_env,
+                                                 list(callbacks), last_checkpoint))
+        remaining = run.total_timesteps - (model.num_timesteps if resumed else 0)
+        if remaining > 0:
             model.learn(
-                total_timesteps=run.total_timesteps,
-                callback=CallbackList([save_cfg, eval_cb, _PrintEpisodes(config.verbose)]),
+                total_timesteps=remaining,
+                callback=CallbackList(callbacks),
                 tb_log_name=_run_name(config),
+                reset_num_timesteps=not resumed,
                 progress_bar=config.progress_bar,
             )
         records = [
@@ -296,6 +312,8 @@ def train(config: TrainConfig) -> dict[str, Any]:
         path = Path(config.json_summary)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(summary, indent=2) + "\n")
+    if config.checkpoint_dir:  # the run is complete: its summary (and saved model) are what is kept
+        shutil.rmtree(config.checkpoint_dir, ignore_errors=True)
     if config.verbose:
         print(f"final return {summary['final_return_mean']:.1f} +/- {summary['final_return_std']:.1f}"
               f" after {model.num_timesteps} steps, {summary['wall_time_s']:.0f} s")
@@ -367,6 +385,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-path", default=None, help="save the trained model here (SB3 zip)")
     p.add_argument("--json-summary", default=None, metavar="PATH", help="write the JSON summary here")
     p.add_argument("--device", default="auto")
+    p.add_argument("--checkpoint-dir", default=None, metavar="DIR",
+                   help="keep a resumable checkpoint here (removed when the run completes)")
+    p.add_argument("--checkpoint-freq", type=int, default=1_000,
+                   help="env steps between checkpoints (each at the next episode boundary)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the checkpoint in --checkpoint-dir if there is one")
     p.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads (default 1: fastest for small nets on few cores; "
                    "0 keeps torch's)")
@@ -389,6 +413,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
             eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, hyperparams=hyper,
             env_kwargs=env_kwargs, progress_bar=args.progress_bar, save_path=args.save_path,
             json_summary=args.json_summary, verbose=args.verbose, device=args.device,
+            checkpoint_dir=args.checkpoint_dir, checkpoint_freq=args.checkpoint_freq, resume=args.resume,
         )
     except ValueError as err:  # HyperparameterError is a ValueError too
         raise ConfigError(str(err)) from None

@@ -8,9 +8,17 @@ Usage:
     # tables, CSV and plot only, from the summaries already there
     python scripts/compare.py report results/baselines
 
-A run whose summary already exists is skipped (interrupt and restart freely); ``--force`` reruns.
-``report`` writes ``summary.csv``, ``curves.png`` and ``README.md`` into the folder, and the table
-into the project README between ``<!-- results:<folder name>:start/end -->`` markers if present.
+    # a sweep file (algos, envs, seeds, budgets per pair, evaluation), on Ray
+    python scripts/compare.py run --config sweep.yml --out results/sweep --backend ray
+
+The sweep itself is :mod:`mbrl_agents.comparison.sweep`: bad algos, envs and budgets, and a
+results folder that holds a run with other settings, are refused before anything runs. A run whose
+summary already exists is skipped (interrupt and restart freely); ``--force`` reruns.
+``report`` writes ``summary.csv``, ``curves.png``, one ``curves_<env>.png`` per env (log axis,
+median and interquartile band, oracle and random lines), ``stats.json`` / ``aggregate.png`` (IQM
+and friends of the normalised scores, with the ``compare`` extra) and ``README.md`` into the folder,
+and the table into the project README between ``<!-- results:<folder name>:start/end -->`` markers
+if present.
 """
 
 from __future__ import annotations
@@ -18,17 +26,18 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
-import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from mbrl_agents.comparison.report import env_figures, score_statistics  # noqa: E402
+from mbrl_agents.comparison.sweep import BACKENDS, SweepConfig, SweepError, run_sweep  # noqa: E402
 from mbrl_agents.results import (  # noqa: E402
     csv_rows,
+    keep_history,
     load_summaries,
     markdown_table,
     plot_curves,
@@ -46,6 +55,11 @@ UNSCORED = frozenset({"mbrl/LinearQuadratic-v0"})
 NORMALISATION = ROOT / "results" / "oracle" / "normalisation.json"
 
 
+def reference_file() -> dict[str, dict[str, Any]]:
+    """The committed score references (``results/oracle/normalisation.json``), or none."""
+    return json.loads(NORMALISATION.read_text()) if NORMALISATION.exists() else {}
+
+
 def thresholds() -> dict[str, float]:
     """:data:`THRESHOLDS`, plus the return of score :data:`SCORE_THRESHOLD` for every other env
     in ``results/oracle/normalisation.json`` (``R_random + 0.9 (R_oracle - R_random)``)."""
@@ -57,44 +71,28 @@ def thresholds() -> dict[str, float]:
     return out
 
 
-def _summary_path(out: Path, algo: str, env: str, seed: int) -> Path:
-    return out / f"{algo}_{env.replace('/', '-')}_s{seed}.json"
-
-
 def run(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    jobs = []
-    for algo in args.algos:
-        for env in args.envs:
-            for seed in args.seeds:
-                path = _summary_path(out, algo, env, seed)
-                if path.exists() and not args.force:
-                    print(f"skip (done): {path}")
-                    continue
-                cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), "--algo", algo, "--env", env,
-                       "--seed", str(seed), "--eval-freq", str(args.eval_freq), "--eval-episodes",
-                       str(args.eval_episodes), "--tensorboard-log", args.tensorboard_log,
-                       "--json-summary", str(path), "--verbose", "0"]
-                if args.total_timesteps is not None:
-                    cmd += ["--total-timesteps", str(args.total_timesteps)]
-                jobs.append((f"{algo} {env} seed {seed}", cmd, path))
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-
-    def launch(job: tuple[str, list[str], Path]) -> int:
-        name, cmd, path = job
-        log = path.with_suffix(".log")
-        with open(log, "w") as fh:
-            rc = subprocess.call(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env)
-        print(f"{'done' if rc == 0 else f'FAILED (rc={rc}, see {log})'}: {name}", flush=True)
-        if rc == 0:
-            log.unlink()
-        return rc
-
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        codes = list(pool.map(launch, jobs))
-    report(argparse.Namespace(folder=str(out), readme=args.readme))
-    return 1 if any(codes) else 0
+    if args.config:
+        if args.algos or args.envs:
+            print("compare.py: error: give either --config or --algos/--envs", file=sys.stderr)
+            return 2
+        config = SweepConfig.from_yaml(args.config)
+    else:
+        if not args.algos or not args.envs:
+            print("compare.py: error: --algos and --envs are required without --config", file=sys.stderr)
+            return 2
+        config = SweepConfig(algos=tuple(args.algos), envs=tuple(args.envs), seeds=tuple(args.seeds),
+                             total_timesteps=args.total_timesteps, eval_freq=args.eval_freq,
+                             eval_episodes=args.eval_episodes)
+    try:
+        codes = run_sweep(config, args.out, backend=args.backend, jobs=args.jobs, address=args.address,
+                          num_cpus=args.num_cpus, num_gpus=args.num_gpus, force=args.force,
+                          tensorboard_log=args.tensorboard_log)
+    except SweepError as err:
+        print(f"compare.py: error: {err}", file=sys.stderr)
+        return 2
+    report(argparse.Namespace(folder=str(args.out), readme=args.readme))
+    return 1 if any(codes.values()) else 0
 
 
 def report(args: argparse.Namespace) -> int:
@@ -127,11 +125,17 @@ def report(args: argparse.Namespace) -> int:
     has_curves = any(len(s["eval"]) > 1 for s in summaries)
     if has_curves:
         plot_curves(summaries, folder / "curves.png", limits)
-    (folder / "README.md").write_text(
-        f"# {folder.name}\n\nGenerated by `python scripts/compare.py report {folder}` from the JSON "
-        "summaries in this folder (each written by `scripts/train.py --json-summary`).\n\n"
-        f"{table}" + ("\n![eval return curves](curves.png)\n" if has_curves else "")
-    )
+    references = {e: r for e, r in {**reference_file(), **refs}.items() if e not in UNSCORED}
+    figures = env_figures(summaries, folder, references, limits) if has_curves else []
+    statistics, data = score_statistics(summaries, references, folder)
+    if data:
+        (folder / "stats.json").write_text(json.dumps(data, indent=2) + "\n")
+    generated = (f"# {folder.name}\n\nGenerated by `python scripts/compare.py report {folder}` from the JSON "
+                 "summaries in this folder (each written by `scripts/train.py --json-summary`).\n\n"
+                 f"{table}{statistics}" + ("\n![eval return curves](curves.png)\n" if has_curves else "")
+                 + "".join(f"\n![{p.stem}]({p.name})\n" for p in figures))
+    target = folder / "README.md"
+    target.write_text(keep_history(target.read_text() if target.exists() else None, generated))
     readme = Path(args.readme)
     if readme.exists():
         text = readme.read_text()
@@ -147,15 +151,22 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="train algos x envs x seeds, then report")
-    r.add_argument("--algos", nargs="+", required=True)
-    r.add_argument("--envs", nargs="+", required=True)
+    r.add_argument("--config", default=None, help="a sweep YAML (SweepConfig's fields) instead of the flags")
+    r.add_argument("--algos", nargs="+", default=None)
+    r.add_argument("--envs", nargs="+", default=None)
     r.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    r.add_argument("--total-timesteps", type=int, default=None)
+    r.add_argument("--total-timesteps", type=int, default=None,
+                   help="budget of every pair (default: the tuned n_timesteps of each algo's YAML)")
     r.add_argument("--eval-freq", type=int, default=500)
     r.add_argument("--eval-episodes", type=int, default=5)
     r.add_argument("--out", required=True)
-    r.add_argument("--tensorboard-log", default="runs/compare")
-    r.add_argument("--jobs", type=int, default=2, help="runs in parallel (one core each)")
+    r.add_argument("--tensorboard-log", default=None, help="TensorBoard root (default: OUT/tb)")
+    r.add_argument("--backend", choices=BACKENDS, default="local")
+    r.add_argument("--jobs", type=int, default=2, help="local backend: runs in parallel (one core each)")
+    r.add_argument("--address", default=None, help="ray backend: cluster address (default: RAY_ADDRESS, "
+                   "else a local Ray)")
+    r.add_argument("--num-cpus", type=float, default=1.0, help="ray backend: CPUs per run")
+    r.add_argument("--num-gpus", type=float, default=0.0, help="ray backend: GPUs per run")
     r.add_argument("--force", action="store_true", help="rerun even if a summary exists")
     r.add_argument("--readme", default=str(ROOT / "README.md"))
     s = sub.add_parser("report", help="tables, CSV and plot from existing summaries")

@@ -10,6 +10,7 @@ import pytest
 from mbrl_agents.results import (
     csv_rows,
     first_crossing,
+    keep_history,
     load_summaries,
     markdown_table,
     normalised_score,
@@ -82,3 +83,11 @@ def test_reference_files_next_to_summaries_are_skipped(tmp_path: Path) -> None:
     (tmp_path / "other.json").write_text(json.dumps({"env": "Pendulum-v1"}))
     with pytest.raises(ValueError, match="not a run summary"):
         load_summaries(tmp_path)
+
+
+def test_keep_history_carries_the_hand_written_section_over() -> None:
+    old = "# mbrl\n\nold table\n\n## History\n\n- horizon 30: -644\n"
+    expected = "# mbrl\n\nnew table\n\n## History\n\n- horizon 30: -644\n"
+    assert keep_history(old, "# mbrl\n\nnew table\n") == expected
+    assert keep_history(None, "new\n") == "new\n"
+    assert keep_history("# no history here\n", "new\n") == "new\n"

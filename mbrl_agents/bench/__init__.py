@@ -30,6 +30,8 @@ Sections:
     threads        (only with ``--only threads``) the same PETS / iLQR training job through
                    ``scripts/train.py`` and through plain Python with no thread variables set
                    (the agents' ``threads="auto"``); target: plain Python within 1.3x.
+    comparison     (only with ``--only comparison``) one iLQR run on the local and on the Ray sweep
+                   backend: Ray's overhead beyond its start-up; target <= 5 % of the run.
     models_gp      GP fit (N=300, D=5, E=4; target <= 2 s), one moment-matching step (<= 2 ms), a
                    40-step moment-matched trajectory plus gradient (``mbrl_agents.models.trajectory``;
                    <= 0.2 s), and fit time vs N,
@@ -51,7 +53,17 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from mbrl_agents.bench import agents, envs, ilqr, models_ensemble, models_gp, peers, sampling, threads
+from mbrl_agents.bench import (
+    agents,
+    comparison,
+    envs,
+    ilqr,
+    models_ensemble,
+    models_gp,
+    peers,
+    sampling,
+    threads,
+)
 from mbrl_agents.bench.harness import DEFAULT_OUT, ROOT, Opts, Section, cell, run_section, write_report
 
 SECTIONS: dict[str, Section] = {s.name: s for s in (
@@ -65,9 +77,10 @@ SECTIONS: dict[str, Section] = {s.name: s for s in (
     Section("models_gp", models_gp.bench_models_gp, models_gp.REPORT_FIELDS),
     Section("agents", agents.bench_agents, agents.REPORT_FIELDS, agents.NOTES),
     Section("threads", threads.bench_threads, threads.REPORT_FIELDS),
+    Section("comparison", comparison.bench_comparison, comparison.REPORT_FIELDS),
 )}
 """Every section, in run and report order."""
-OPT_IN = frozenset({"threads"})
+OPT_IN = frozenset({"threads", "comparison"})
 """Sections that run only when named in ``--only`` (several minutes of full training runs)."""
 
 

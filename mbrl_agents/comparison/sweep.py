@@ -1,0 +1,377 @@
+"""Sweeps: algos x envs x seeds, each run one ``scripts/train.py`` job, on a local or Ray backend.
+
+A sweep is described by a :class:`SweepConfig` (YAML or flags) and expands to :class:`RunSpec`\\ s.
+Its results folder holds
+
+- ``sweep.json``: the settings of every run that was ever started in it; a sweep that would run
+  one of them with other settings (another budget, other evaluation settings) is refused before
+  anything runs, naming the run -- several sweeps may share a folder as long as they agree;
+- ``<algo>_<env>_s<seed>.json``: each run's JSON summary (written last, so its presence means the
+  run finished; a restarted sweep skips those runs), the files ``scripts/compare.py report`` reads;
+- ``tb/``: one TensorBoard root for all runs (``tensorboard --logdir <folder>/tb`` overlays them on
+  the same ``eval/mean_reward`` axis);
+- ``checkpoints/<name>/``: a running run's checkpoint (removed when it completes); a sweep restarted
+  after a kill skips the finished runs and continues the killed ones from their checkpoints
+  (``train.py --resume``), their TensorBoard curves continuing in the same run folders;
+- ``<name>.log``: the output of a run that failed.
+
+Backends: ``local`` (default) runs ``jobs`` training processes at a time on this machine; ``ray``
+submits each run as a Ray task with ``num_cpus`` / ``num_gpus`` (joining the cluster at
+``address`` or ``RAY_ADDRESS``, else starting a local Ray), its results folder on storage every
+node sees.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from mbrl_agents.configs import plain
+
+#: The repository root (``scripts/train.py`` lives below it).
+ROOT = Path(__file__).resolve().parents[2]
+#: Environment of every training process: one BLAS/torch thread (each run gets one core).
+RUN_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+BACKENDS = ("local", "ray")
+
+
+class SweepError(ValueError):
+    """A sweep that cannot run as described (unknown algo or env, missing budget, foreign folder)."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One training run of a sweep."""
+
+    algo: str
+    """Registered algorithm name."""
+    env: str
+    """Gymnasium env id."""
+    seed: int
+    """Seed of the run."""
+    total_timesteps: int
+    """Env steps to train (0: evaluate only, for the oracles and the random agent)."""
+    eval_freq: int
+    """Evaluate every this many env steps (0: at the end only)."""
+    eval_episodes: int
+    """Episodes per evaluation."""
+
+    @property
+    def name(self) -> str:
+        """``<algo>_<env>_s<seed>`` with ``/`` in the env id replaced by ``-``."""
+        return f"{self.algo}_{self.env.replace('/', '-')}_s{self.seed}"
+
+    def summary_path(self, out: Path) -> Path:
+        """Where the run's JSON summary goes."""
+        return out / f"{self.name}.json"
+
+    def log_path(self, out: Path) -> Path:
+        """Where the run's output goes (kept only if it fails)."""
+        return out / f"{self.name}.log"
+
+    def settings(self) -> dict[str, Any]:
+        """What must agree between two sweeps that share this run."""
+        return {"total_timesteps": self.total_timesteps, "eval_freq": self.eval_freq,
+                "eval_episodes": self.eval_episodes}
+
+    def command(self, out: Path, tensorboard_log: Path | None = None) -> list[str]:
+        """The ``scripts/train.py`` command line of this run, writing into ``out``.
+
+        Args:
+            out: the results folder.
+            tensorboard_log: the TensorBoard root (default ``out / "tb"``).
+        """
+        return [sys.executable, str(ROOT / "scripts" / "train.py"), "--algo", self.algo, "--env", self.env,
+                "--seed", str(self.seed), "--total-timesteps", str(self.total_timesteps),
+                "--eval-freq", str(self.eval_freq), "--eval-episodes", str(self.eval_episodes),
+                "--tensorboard-log", str(tensorboard_log or out / "tb"),
+                "--json-summary", str(self.summary_path(out)), "--verbose", "0",
+                "--checkpoint-dir", str(self.checkpoint_dir(out)), "--resume"]
+
+    def checkpoint_dir(self, out: Path) -> Path:
+        """Where the run keeps its resumable checkpoint while it runs (:mod:`mbrl_agents.checkpoint`)."""
+        return out / "checkpoints" / self.name
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """What a sweep runs: every algo on every env with every seed, with a budget per (algo, env)."""
+
+    algos: tuple[str, ...]
+    """Registered algorithm names (``mbrl_agents.algos.ALGOS``)."""
+    envs: tuple[str, ...]
+    """Gymnasium env ids."""
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    """Seeds; each (algo, env) pair runs once per seed."""
+    total_timesteps: int | None = None
+    """Default budget (env steps) of every pair without its own entry in ``budgets``; None takes
+    the tuned ``n_timesteps`` of the algo's YAML for that env (0 for agents that do not learn)."""
+    budgets: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
+    """Budgets per pair, ``{algo: {env: steps}}``; they override ``total_timesteps``."""
+    eval_freq: int = 500
+    """Evaluate every this many env steps (0: at the end only)."""
+    eval_episodes: int = 5
+    """Episodes per evaluation."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "algos", tuple(self.algos))
+        object.__setattr__(self, "envs", tuple(self.envs))
+        object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
+        if not self.algos or not self.envs or not self.seeds:
+            raise SweepError("a sweep needs at least one algo, one env and one seed")
+        if self.eval_freq < 0 or self.eval_episodes < 1:
+            raise SweepError(f"need eval_freq >= 0 and eval_episodes >= 1, got {self.eval_freq}, "
+                             f"{self.eval_episodes}")
+        for algo, per_env in self.budgets.items():
+            if algo not in self.algos:
+                raise SweepError(f"budgets name algo {algo!r}, which the sweep does not run")
+            for env, steps in per_env.items():
+                if env not in self.envs:
+                    raise SweepError(f"budgets[{algo!r}] name env {env!r}, which the sweep does not run")
+                if int(steps) < 0:
+                    raise SweepError(f"budget of ({algo}, {env}) must be >= 0, got {steps}")
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any]) -> SweepConfig:
+        """A config from plain data (a parsed YAML file); unknown keys are refused."""
+        known = set(cls.__dataclass_fields__)
+        bad = sorted(set(data) - known)
+        if bad:
+            raise SweepError(f"unknown sweep setting(s) {bad}; valid: {', '.join(sorted(known))}")
+        return cls(**dict(data))
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> SweepConfig:
+        """A config from a YAML file with :class:`SweepConfig`'s fields as keys."""
+        data = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(data, Mapping):
+            raise SweepError(f"{path}: a sweep file must be a mapping of settings")
+        return cls.from_mapping(data)
+
+    def budget(self, algo: str, env: str, tuned: Callable[[str, str], int | None] | None = None) -> int:
+        """The env steps of a pair: ``budgets``, else ``total_timesteps``, else ``tuned(algo, env)``.
+
+        Raises:
+            SweepError: if none of them gives one.
+        """
+        steps = self.budgets.get(algo, {}).get(env, self.total_timesteps)
+        if steps is None and tuned is not None:
+            steps = tuned(algo, env)
+        if steps is None:
+            raise SweepError(f"no budget for ({algo}, {env}): give total_timesteps or budgets[{algo}][{env}]")
+        return int(steps)
+
+    def runs(self, tuned: Callable[[str, str], int | None] | None = None) -> list[RunSpec]:
+        """Every run, algo-major (so that a partial sweep has whole algorithms first).
+
+        Args:
+            tuned: the tuned budget of a pair, for pairs the config gives none (see :func:`validate`).
+        """
+        return [RunSpec(a, e, s, self.budget(a, e, tuned), self.eval_freq, self.eval_episodes)
+                for a in self.algos for e in self.envs for s in self.seeds]
+
+    def to_plain(self) -> dict[str, Any]:
+        """JSON-safe settings (what ``sweep.json`` holds)."""
+        return plain(asdict(self))
+
+
+def validate(config: SweepConfig) -> list[RunSpec]:
+    """Checks every algo, env and budget before anything runs; returns the runs.
+
+    Raises:
+        SweepError: naming the first unknown algo or env, or the pair without a budget.
+    """
+    import gymnasium as gym
+
+    import envs  # noqa: F401  - registers the mbrl/ ids
+    from mbrl_agents.algos import ALGOS, default_hyperparams
+
+    def tuned(algo: str, env: str) -> int | None:
+        spec = ALGOS[algo]
+        if not spec.learns:
+            return 0
+        steps = default_hyperparams(spec, env).get("n_timesteps")
+        return None if steps is None else int(steps)
+
+    for algo in config.algos:
+        if algo not in ALGOS:
+            raise SweepError(f"unknown algo {algo!r} in the sweep; registered: {', '.join(sorted(ALGOS))}")
+    for env in config.envs:
+        if env not in gym.registry:
+            raise SweepError(f"unknown env {env!r} in the sweep (not a registered Gymnasium id)")
+    runs = config.runs(tuned)
+    for run in runs:
+        if run.total_timesteps > 0 and not ALGOS[run.algo].learns:
+            raise SweepError(f"{run.algo} does not learn: its budget on {run.env} must be 0, "
+                             f"got {run.total_timesteps}")
+    return runs
+
+
+#: The record of a results folder's runs.
+RECORD = "sweep.json"
+
+
+def prepare_folder(out: Path, runs: Sequence[RunSpec]) -> None:
+    """Creates the results folder and records the runs' settings, or checks they agree with it.
+
+    A run already recorded (or with a summary from before records were kept) must have the same
+    settings; new runs are added to the record.
+
+    Raises:
+        SweepError: naming the first run that the folder holds with other settings.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / RECORD
+    record: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {"runs": {}}
+    known = record.setdefault("runs", {})
+    for run in runs:
+        mine = run.settings()
+        theirs = known.get(run.name)
+        if theirs is None and run.summary_path(out).exists():  # a summary without a record
+            summary = json.loads(run.summary_path(out).read_text())
+            theirs = {**mine, "total_timesteps": summary.get("total_timesteps")}
+        if theirs is not None and theirs != mine:
+            differ = {k: (theirs.get(k), mine[k]) for k in mine if theirs.get(k) != mine[k]}
+            raise SweepError(f"{out} holds run {run.name} with other settings (folder vs this sweep: "
+                             f"{differ}); use another folder or the same settings")
+        known[run.name] = mine
+    path.write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
+
+
+def pending(runs: Sequence[RunSpec], out: Path) -> list[RunSpec]:
+    """The runs without a summary yet (a summary is written last: its presence means done)."""
+    return [r for r in runs if not r.summary_path(out).exists()]
+
+
+def _run_process(command: list[str], log: Path, extra_env: Mapping[str, str] | None = None) -> int:
+    """Runs one training process; keeps its output only if it fails. Returns the exit code."""
+    env = {**os.environ, **RUN_ENV, **(extra_env or {})}
+    with open(log, "w") as fh:
+        rc = subprocess.call(command, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=str(ROOT))
+    if rc == 0:
+        log.unlink(missing_ok=True)
+    return rc
+
+
+def run_local(runs: Sequence[RunSpec], out: Path, jobs: int = 2,
+              report: Callable[[RunSpec, int], None] | None = None,
+              tensorboard_log: Path | None = None) -> dict[str, int]:
+    """Runs ``runs`` as training processes, ``jobs`` at a time. Returns exit codes by run name."""
+    if jobs < 1:
+        raise SweepError(f"jobs must be >= 1, got {jobs}")
+
+    def launch(run: RunSpec) -> int:
+        rc = _run_process(run.command(out, tensorboard_log), run.log_path(out))
+        if report is not None:
+            report(run, rc)
+        return rc
+
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        codes = list(pool.map(launch, runs))
+    return {r.name: c for r, c in zip(runs, codes)}
+
+
+def run_ray(runs: Sequence[RunSpec], out: Path, address: str | None = None, num_cpus: float = 1.0,
+            num_gpus: float = 0.0, report: Callable[[RunSpec, int], None] | None = None,
+            tensorboard_log: Path | None = None) -> dict[str, int]:
+    """Runs ``runs`` as Ray tasks (each one training process). Returns exit codes by run name.
+
+    Args:
+        runs: the runs.
+        out: the results folder (on storage every node of the cluster sees).
+        address: a cluster's address (``ray start --head`` prints it); None takes ``RAY_ADDRESS``,
+            and without one starts a local Ray instance.
+        num_cpus: CPUs each run reserves.
+        num_gpus: GPUs each run reserves.
+        report: called with each run and its exit code as it finishes.
+        tensorboard_log: the TensorBoard root (default ``out / "tb"``).
+
+    Raises:
+        SweepError: if Ray is not installed (``pip install "mbrl_agents[ray]"``).
+    """
+    try:
+        import ray
+    except ImportError:
+        raise SweepError('the ray backend needs Ray: pip install "mbrl_agents[ray]"') from None
+    address = address or os.environ.get("RAY_ADDRESS")
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                 runtime_env={"env_vars": RUN_ENV})
+
+    @ray.remote(num_cpus=num_cpus, num_gpus=num_gpus)
+    def task(command: list[str], log: str) -> int:
+        return _run_process(command, Path(log))
+
+    try:
+        refs = {task.remote(r.command(out, tensorboard_log), str(r.log_path(out))): r for r in runs}
+        codes: dict[str, int] = {}
+        remaining = list(refs)
+        while remaining:
+            done, remaining = ray.wait(remaining, num_returns=1)
+            run = refs[done[0]]
+            codes[run.name] = int(ray.get(done[0]))
+            if report is not None:
+                report(run, codes[run.name])
+        return {r.name: codes[r.name] for r in runs}
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_sweep(config: SweepConfig, out: str | Path, backend: str = "local", jobs: int = 2,
+              address: str | None = None, num_cpus: float = 1.0, num_gpus: float = 0.0,
+              verbose: bool = True, force: bool = False,
+              tensorboard_log: str | Path | None = None) -> dict[str, int]:
+    """Validates, prepares the folder, and runs every run that has no summary yet.
+
+    Args:
+        config: the sweep.
+        out: its results folder.
+        backend: ``"local"`` or ``"ray"``.
+        jobs: runs at a time on the local backend.
+        address, num_cpus, num_gpus: the Ray backend's cluster address and per-run resources.
+        verbose: print progress.
+        force: run every run again, finished or not.
+        tensorboard_log: the TensorBoard root (default ``out/tb``).
+
+    Returns:
+        Exit codes by run name of the runs started now (an empty dict when all were done).
+
+    Raises:
+        SweepError: for a bad sweep, a foreign results folder or an unknown backend.
+    """
+    if backend not in BACKENDS:
+        raise SweepError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    folder = Path(out)
+    runs = validate(config)
+    prepare_folder(folder, runs)
+    todo = list(runs) if force else pending(runs, folder)
+    tb = Path(tensorboard_log) if tensorboard_log else None
+    if verbose:
+        print(f"{len(runs) - len(todo)} of {len(runs)} runs done; running {len(todo)} on {backend}",
+              flush=True)
+
+    def report(run: RunSpec, rc: int) -> None:
+        if verbose:
+            where = run.log_path(folder)
+            print(f"{'done' if rc == 0 else f'FAILED (rc={rc}, see {where})'}: {run.name}", flush=True)
+
+    if not todo:
+        return {}
+    if backend == "ray":
+        return run_ray(todo, folder, address, num_cpus, num_gpus, report, tb)
+    return run_local(todo, folder, jobs, report, tb)
+
+
+__all__ = ["BACKENDS", "RECORD", "RunSpec", "SweepConfig", "SweepError", "pending", "prepare_folder",
+           "run_local", "run_ray", "run_sweep", "validate"]

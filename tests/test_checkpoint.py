@@ -1,0 +1,81 @@
+"""Resumable runs: a train.py run killed (SIGKILL) after a checkpoint continues to the very summary
+of an uninterrupted run, logging into the same TensorBoard run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mbrl_agents.training import TrainConfig
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY_ENSEMBLE = "ensemble={members: 2, hidden: [16, 16], epochs: 5}"
+#: (algo, env, hyper-parameter overrides): small enough for a run of 600 steps in ~20 s
+RUNS = {
+    "pets": ("pets", "mbrl/PendulumSwingUp-v0", [TINY_ENSEMBLE, "horizon=8", "population=20", "iterations=1",
+                                                 "particles=2", "planner_config={num_elites: 4}",
+                                                 "learning_starts=50"]),
+    "ilqr": ("ilqr", "mbrl/PendulumSwingUp-v0", [TINY_ENSEMBLE, "horizon=8", "learning_starts=50"]),
+    "sac": ("sac", "Pendulum-v1", ["learning_starts=100", "policy_kwargs={net_arch: [32, 32]}"]),
+    "td3": ("td3", "Pendulum-v1", ["learning_starts=100", "policy_kwargs={net_arch: [32, 32]}"]),
+    "mbpo": ("mbpo", "Pendulum-v1", ["learning_starts=100", TINY_ENSEMBLE, "model_train_freq=100",
+                                     "rollouts_per_step=10", "gradient_steps=2",
+                                     "policy_kwargs={net_arch: [32, 32]}"]),
+}
+
+
+def command(name: str, out: Path, tb: str, summary: str, checkpoint: Path | None) -> list[str]:
+    algo, env, hyper = RUNS[name]
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), "--algo", algo, "--env", env,
+           "--total-timesteps", "600", "--eval-freq", "200", "--eval-episodes", "1", "--seed", "0",
+           "--verbose", "0", "--tensorboard-log", str(out / tb), "--json-summary", str(out / summary),
+           "--checkpoint-freq", "200", "--hyperparams", *hyper]
+    if checkpoint is not None:
+        cmd += ["--checkpoint-dir", str(checkpoint), "--resume"]
+    return cmd
+
+
+def kill_after_first_checkpoint_and_resume(name: str, out: Path) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run(command(name, out, "tb_a", "a.json", None), env=env, check=True, timeout=600)
+    checkpoint = out / "checkpoint"
+    proc = subprocess.Popen(command(name, out, "tb_b", "b.json", checkpoint), env=env)
+    deadline = time.monotonic() + 600
+    while not (checkpoint / "state.json").exists():
+        assert proc.poll() is None, "the run finished before its first checkpoint"
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (out / "b.json").exists()
+    assert json.loads((checkpoint / "state.json").read_text())["num_timesteps"] == 200
+    subprocess.run(command(name, out, "tb_b", "b.json", checkpoint), env=env, check=True, timeout=600)
+    a, b = (json.loads((out / f).read_text()) for f in ("a.json", "b.json"))
+    a.pop("wall_time_s"), b.pop("wall_time_s")
+    assert a == b  # every evaluation identical: the resumed run is the uninterrupted one
+    assert [p.name for p in (out / "tb_b").iterdir()] == [p.name for p in (out / "tb_a").iterdir()]
+    assert not checkpoint.exists()  # a finished run drops its checkpoint
+
+
+def test_a_killed_pets_run_resumes_to_the_uninterrupted_summary(tmp_path: Path) -> None:
+    kill_after_first_checkpoint_and_resume("pets", tmp_path)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["ilqr", "sac", "td3", "mbpo"])
+def test_killed_runs_of_every_kind_resume_exactly(name: str, tmp_path: Path) -> None:
+    kill_after_first_checkpoint_and_resume(name, tmp_path)
+
+
+def test_resume_needs_a_checkpoint_dir() -> None:
+    with pytest.raises(ValueError, match="checkpoint_dir"):
+        TrainConfig(algo="pets", env="Pendulum-v1", resume=True)
+    with pytest.raises(ValueError, match="checkpoint_freq"):
+        TrainConfig(algo="pets", env="Pendulum-v1", checkpoint_dir="x", checkpoint_freq=0)

@@ -1,0 +1,61 @@
+"""A sweep's report: speed-ups against the best model-free agent, per-env figures, score statistics."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from mbrl_agents.comparison.report import env_figures, normalised_final_scores, score_statistics
+from mbrl_agents.results import markdown_table, speedups, steps_to_threshold
+
+REFS = {"E": {"random": -100.0, "oracle": 0.0, "oracle_algo": "ilqr-oracle"}}
+
+
+def summary(algo: str, seed: int, curve: list[tuple[int, float]], env: str = "E") -> dict[str, Any]:
+    return {"algo": algo, "env": env, "seed": seed, "total_timesteps": curve[-1][0], "wall_time_s": 1.0,
+            "eval": [{"timesteps": t, "return_mean": r, "return_std": 0.0} for t, r in curve],
+            "final_return_mean": curve[-1][1], "final_return_std": 0.0}
+
+
+def sweep() -> list[dict[str, Any]]:
+    out = []
+    for seed in range(3):
+        out.append(summary("sac", seed, [(1000, -80.0), (4000, -20.0 - seed), (8000, -5.0)]))
+        out.append(summary("pets", seed, [(100, -50.0), (400, -10.0 - seed), (800, -8.0)]))
+        out.append(summary("random", seed, [(0, -100.0)]))
+    return out
+
+
+def test_speed_up_is_the_best_model_free_median_over_the_agent_s() -> None:
+    data = sweep()
+    assert steps_to_threshold([s for s in data if s["algo"] == "pets"], -15.0) == 400
+    assert steps_to_threshold([s for s in data if s["algo"] == "sac"], -15.0) == 8000
+    factors = speedups(data, {"E": -15.0})
+    assert factors[("pets", "E")] == pytest.approx(20.0)  # 8000 / 400
+    assert factors[("sac", "E")] == pytest.approx(1.0)
+    assert factors[("random", "E")] is None  # never reaches it
+    assert speedups(data, {})[("pets", "E")] is None  # no threshold
+    table = markdown_table(data, {"E": -15.0})
+    assert "speed-up in steps vs best model-free" in table and "| 20.0× |" in table
+
+
+def test_normalised_scores_use_the_shared_seeds_and_leave_the_references_out() -> None:
+    data = [s for s in sweep() if not (s["algo"] == "sac" and s["seed"] == 2)]
+    scores, envs = normalised_final_scores(data, REFS)
+    assert envs == ["E"] and set(scores) == {"pets", "sac"}
+    np.testing.assert_allclose(scores["pets"][:, 0], [0.92, 0.92])  # seeds 0, 1: (-8 + 100) / 100
+    np.testing.assert_allclose(scores["sac"][:, 0], [0.95, 0.95])
+
+
+def test_score_statistics_and_figures(tmp_path: Path) -> None:
+    pytest.importorskip("rliable")
+    markdown, data = score_statistics(sweep(), REFS, tmp_path, reps=200)
+    assert "| pets |" in markdown and "IQM" in markdown
+    assert data["algos"]["pets"]["iqm"]["point"] == pytest.approx(0.92)
+    assert (tmp_path / "aggregate.png").stat().st_size > 0
+    paths = env_figures(sweep(), tmp_path, REFS, {"E": -15.0})
+    assert [p.name for p in paths] == ["curves_E.png"] and paths[0].stat().st_size > 0
+    assert score_statistics(sweep(), {}, None) == ("", {})  # no references: nothing to say

@@ -1,0 +1,98 @@
+"""Sweeps: expansion, validation before anything runs, folder records, resumable local runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from mbrl_agents.comparison.sweep import (
+    RunSpec,
+    SweepConfig,
+    SweepError,
+    pending,
+    prepare_folder,
+    run_sweep,
+    validate,
+)
+
+
+def test_expands_algos_envs_seeds_with_per_pair_budgets() -> None:
+    cfg = SweepConfig(algos=("sac", "pets"), envs=("Pendulum-v1", "mbrl/PendulumSwingUp-v0"), seeds=(0, 1),
+                      total_timesteps=1000, budgets={"pets": {"Pendulum-v1": 400}})
+    runs = cfg.runs()
+    assert len(runs) == 8
+    assert {(r.algo, r.env, r.total_timesteps) for r in runs} == {
+        ("sac", "Pendulum-v1", 1000), ("sac", "mbrl/PendulumSwingUp-v0", 1000),
+        ("pets", "Pendulum-v1", 400), ("pets", "mbrl/PendulumSwingUp-v0", 1000)}
+    assert runs[0].name == "sac_Pendulum-v1_s0"
+    assert RunSpec("pets", "mbrl/PendulumSwingUp-v0", 3, 1, 0, 1).name == "pets_mbrl-PendulumSwingUp-v0_s3"
+
+
+def test_yaml_and_bad_settings_are_refused_naming_the_entry(tmp_path: Path) -> None:
+    path = tmp_path / "sweep.yml"
+    path.write_text("algos: [sac]\nenvs: [Pendulum-v1]\nseeds: [0]\ntotal_timesteps: 10\n")
+    assert SweepConfig.from_yaml(path).runs()[0].total_timesteps == 10
+    path.write_text("algos: [sac]\nenvs: [Pendulum-v1]\nsteps: 10\n")
+    with pytest.raises(SweepError, match="unknown sweep setting.*steps"):
+        SweepConfig.from_yaml(path)
+    with pytest.raises(SweepError, match=r"no budget for \(sac, Pendulum-v1\)"):
+        SweepConfig(algos=("sac",), envs=("Pendulum-v1",)).runs()
+    with pytest.raises(SweepError, match="budgets name algo 'td3'"):
+        SweepConfig(algos=("sac",), envs=("Pendulum-v1",), budgets={"td3": {"Pendulum-v1": 5}})
+    with pytest.raises(SweepError, match="unknown algo 'sacc'"):
+        validate(SweepConfig(algos=("sacc",), envs=("Pendulum-v1",), total_timesteps=5))
+    with pytest.raises(SweepError, match="unknown env 'Pendulum-v9'"):
+        validate(SweepConfig(algos=("sac",), envs=("Pendulum-v9",), total_timesteps=5))
+    with pytest.raises(SweepError, match="random does not learn"):
+        validate(SweepConfig(algos=("random",), envs=("Pendulum-v1",), total_timesteps=5))
+
+
+def test_a_folder_that_holds_a_run_with_other_settings_is_refused(tmp_path: Path) -> None:
+    cfg = SweepConfig(algos=("sac",), envs=("Pendulum-v1",), seeds=(0,), total_timesteps=10)
+    prepare_folder(tmp_path, cfg.runs())
+    prepare_folder(tmp_path, cfg.runs())  # the same sweep again: fine
+    more = SweepConfig(algos=("sac", "td3"), envs=("Pendulum-v1",), seeds=(0, 1), total_timesteps=10)
+    prepare_folder(tmp_path, more.runs())  # more runs with the same settings: fine
+    assert len(json.loads((tmp_path / "sweep.json").read_text())["runs"]) == 4
+    other = SweepConfig(algos=("sac",), envs=("Pendulum-v1",), seeds=(1,), total_timesteps=20)
+    with pytest.raises(SweepError, match="sac_Pendulum-v1_s1 with other settings.*total_timesteps"):
+        prepare_folder(tmp_path, other.runs())
+    # a summary from before records were kept counts too
+    legacy = tmp_path / "legacy"
+    legacy.mkdir()
+    (legacy / "sac_Pendulum-v1_s0.json").write_text(json.dumps({"total_timesteps": 5}))
+    with pytest.raises(SweepError, match="other settings"):
+        prepare_folder(legacy, cfg.runs())
+
+
+def test_a_local_sweep_runs_every_run_once_and_skips_finished_ones(tmp_path: Path) -> None:
+    cfg = SweepConfig(algos=("random",), envs=("Pendulum-v1",), seeds=(0, 1), total_timesteps=0,
+                      eval_freq=0, eval_episodes=1)
+    codes = run_sweep(cfg, tmp_path, jobs=2, verbose=False)
+    assert codes == {"random_Pendulum-v1_s0": 0, "random_Pendulum-v1_s1": 0}
+    for run in cfg.runs():
+        summary = json.loads(run.summary_path(tmp_path).read_text())
+        assert (summary["algo"], summary["env"], summary["seed"]) == (run.algo, run.env, run.seed)
+    assert set(json.loads((tmp_path / "sweep.json").read_text())["runs"]) == set(codes)
+    command = cfg.runs()[0].command(tmp_path)  # every run logs under the sweep's one TensorBoard root
+    assert command[command.index("--tensorboard-log") + 1] == str(tmp_path / "tb")
+    assert pending(cfg.runs(), tmp_path) == []
+    assert run_sweep(cfg, tmp_path, verbose=False) == {}  # resumed: nothing left to run
+    with pytest.raises(SweepError, match="unknown backend"):
+        run_sweep(cfg, tmp_path, backend="slurm", verbose=False)
+
+
+def test_the_ray_backend_gives_the_local_backend_s_summaries(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    cfg = SweepConfig(algos=("random",), envs=("Pendulum-v1",), seeds=(0, 1), total_timesteps=0,
+                      eval_freq=0, eval_episodes=2)
+    local, ray_out = tmp_path / "local", tmp_path / "ray"
+    assert set(run_sweep(cfg, local, backend="local", verbose=False).values()) == {0}
+    assert set(run_sweep(cfg, ray_out, backend="ray", num_cpus=1, verbose=False).values()) == {0}
+    for run in cfg.runs():
+        a = json.loads(run.summary_path(local).read_text())
+        b = json.loads(run.summary_path(ray_out).read_text())
+        a.pop("wall_time_s"), b.pop("wall_time_s")
+        assert a == b
