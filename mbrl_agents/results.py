@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 #: Files that ``scripts/compare.py report`` writes next to the summaries (not summaries themselves).
-REPORT_FILES = frozenset({"normalisation.json", "sweep.json"})
+REPORT_FILES = frozenset({"normalisation.json", "sweep.json", "stats.json"})
 #: Prefixes of other scripts' reference files kept next to the summaries
 #: (``scripts/oracle_same_starts.py``).
 REFERENCE_PREFIXES = ("oracle_same_starts_",)

@@ -59,3 +59,26 @@ def test_score_statistics_and_figures(tmp_path: Path) -> None:
     paths = env_figures(sweep(), tmp_path, REFS, {"E": -15.0})
     assert [p.name for p in paths] == ["curves_E.png"] and paths[0].stat().st_size > 0
     assert score_statistics(sweep(), {}, None) == ("", {})  # no references: nothing to say
+
+
+def test_compare_report_combines_folders_and_skips_its_own_files(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    a, b, out = tmp_path / "a", tmp_path / "b", tmp_path / "headline"
+    for folder, algo in ((a, "sac"), (b, "pets")):
+        folder.mkdir()
+        for s in sweep():
+            if s["algo"] == algo:
+                (folder / f"{algo}_E_s{s['seed']}.json").write_text(json.dumps(s))
+    cmd = [sys.executable, str(root / "scripts" / "compare.py"), "report", str(a), str(b), "--out", str(out),
+           "--readme", str(tmp_path / "none.md")]
+    for _ in range(2):  # the second report reads past the files the first one wrote (stats.json ...)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+    text = (out / "README.md").read_text()
+    assert "| pets | `E` |" in text and "| sac | `E` |" in text and "curves_E.png" in text
+    alone = subprocess.run(cmd[:5] + ["--readme", str(tmp_path / "none.md")], capture_output=True, text=True)
+    assert alone.returncode == 2 and "--out" in alone.stderr

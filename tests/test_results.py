@@ -79,6 +79,8 @@ def test_reference_files_next_to_summaries_are_skipped(tmp_path: Path) -> None:
     from mbrl_agents.results import load_summaries
 
     (tmp_path / "oracle_same_starts_Pendulum-v1.json").write_text(json.dumps({"env": "Pendulum-v1"}))
+    for own in ("normalisation.json", "sweep.json", "stats.json"):  # what the report and sweeps write
+        (tmp_path / own).write_text(json.dumps({"runs": 3}))
     assert load_summaries(tmp_path) == []
     (tmp_path / "other.json").write_text(json.dumps({"env": "Pendulum-v1"}))
     with pytest.raises(ValueError, match="not a run summary"):
