@@ -4,6 +4,7 @@
 |---|---|---|
 | ``mbrl/PendulumSwingUp-v0`` | :mod:`envs.pendulum_swingup` | the lecture's pendulum swing-up |
 | ``mbrl/LinearQuadratic-v0`` | :mod:`envs.linear_quadratic` | x' = Ax + Bu + c, LQR-optimal |
+| ``mbrl/CartPoleSwingUp-v0`` | :mod:`envs.cartpole_swingup` | PILCO's cart-pole swing-up |
 | ``mbrl/BallPaddle-v0`` | :mod:`envs.ball_paddle` | MuJoCo: a SCARA arm keeps a ball bouncing on a paddle |
 
 Registration is by string entry points, so importing this package loads no env module (and no
@@ -21,14 +22,16 @@ from gymnasium.envs.registration import register, registry
 
 if TYPE_CHECKING:
     from envs.ball_paddle import BallPaddleEnv
+    from envs.cartpole_swingup import CartPoleSwingUpEnv
     from envs.linear_quadratic import LinearQuadraticEnv
     from envs.pendulum_swingup import PendulumSwingUpEnv
 
-__all__ = ["ENV_IDS", "BallPaddleEnv", "LinearQuadraticEnv", "PendulumSwingUpEnv"]
+__all__ = ["ENV_IDS", "BallPaddleEnv", "CartPoleSwingUpEnv", "LinearQuadraticEnv", "PendulumSwingUpEnv"]
 
 _SPECS = {
     "mbrl/PendulumSwingUp-v0": ("envs.pendulum_swingup:PendulumSwingUpEnv", 200),
     "mbrl/LinearQuadratic-v0": ("envs.linear_quadratic:LinearQuadraticEnv", 100),
+    "mbrl/CartPoleSwingUp-v0": ("envs.cartpole_swingup:CartPoleSwingUpEnv", 40),
     "mbrl/BallPaddle-v0": ("envs.ball_paddle:BallPaddleEnv", 500),
 }
 #: The ids this package registers.

@@ -107,7 +107,8 @@ def test_mbrl_envs_are_registered_in_either_import_order(first: str) -> None:
     """)
     before, ids, hook, loaders, loaded, lazy_attr = out.strip().splitlines()
     assert before == "False True", "registering must import no env module; the classes are lazy attributes"
-    assert ids == str(["mbrl/BallPaddle-v0", "mbrl/LinearQuadratic-v0", "mbrl/PendulumSwingUp-v0"])
+    assert ids == str(["mbrl/BallPaddle-v0", "mbrl/CartPoleSwingUp-v0", "mbrl/LinearQuadratic-v0",
+                       "mbrl/PendulumSwingUp-v0"])
     assert hook == "False"
     assert "PostExec" not in loaders
     assert loaded == "True False", "gym.make imports the module of its own env only"
