@@ -5,7 +5,8 @@ Kept tiny on purpose: ``envs`` depends on nothing of ours, so what several envs 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any, TypeVar
@@ -98,3 +99,19 @@ class EnvModel:
 def plain_diff(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a - b``, for states without angles."""
     return a - b
+
+
+def check_env_args(obs: str, obs_modes: Sequence[str], render_mode: str | None,
+                   render_modes: Sequence[str], reset_noise: float) -> None:
+    """The constructor checks every env of this package shares.
+
+    Raises:
+        ValueError: for an unknown observation or render mode, or a negative or non-finite
+            ``reset_noise``.
+    """
+    if obs not in obs_modes:
+        raise ValueError(f"unknown obs mode {obs!r}; valid: {', '.join(obs_modes)}")
+    if render_mode is not None and render_mode not in render_modes:
+        raise ValueError(f"unknown render_mode {render_mode!r}; valid: {list(render_modes)}")
+    if not (math.isfinite(reset_noise) and reset_noise >= 0):
+        raise ValueError(f"reset_noise must be finite and >= 0, got {reset_noise}")

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from envs._common import Array, EnvModel, ops, validate_action
+from envs._common import Array, EnvModel, check_env_args, ops, validate_action
 from envs.pendulum_swingup import wrap_angle
 
 ObsMode = Literal["state", "trig"]
@@ -338,14 +338,7 @@ class CartPoleSwingUpEnv(gym.Env[np.ndarray, np.ndarray]):
         reset_noise: float = 0.1,
         render_mode: str | None = None,
     ) -> None:
-        if obs not in OBS_MODES:
-            raise ValueError(f"unknown obs mode {obs!r}; valid: {', '.join(OBS_MODES)}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"unknown render_mode {render_mode!r}; valid: {self.metadata['render_modes']}"
-            )
-        if not (math.isfinite(reset_noise) and reset_noise >= 0):
-            raise ValueError(f"reset_noise must be finite and >= 0, got {reset_noise}")
+        check_env_args(obs, OBS_MODES, render_mode, self.metadata["render_modes"], reset_noise)
         self.params = CartPoleParams(
             cart_mass=cart_mass, pole_mass=pole_mass, pole_length=pole_length, friction=friction, g=g,
             dt=dt, max_force=max_force, substeps=substeps, reward_width=reward_width,

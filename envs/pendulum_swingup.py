@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from envs._common import Array, EnvModel, ops, validate_action
+from envs._common import Array, EnvModel, check_env_args, ops, validate_action
 
 ObsMode = Literal["sincos", "angle"]
 OBS_MODES: tuple[str, ...] = ("sincos", "angle")
@@ -302,14 +302,7 @@ class PendulumSwingUpEnv(gym.Env[np.ndarray, np.ndarray]):
         reset_noise: float = 0.05,
         render_mode: str | None = None,
     ) -> None:
-        if obs not in OBS_MODES:
-            raise ValueError(f"unknown obs mode {obs!r}; valid: {', '.join(OBS_MODES)}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"unknown render_mode {render_mode!r}; valid: {self.metadata['render_modes']}"
-            )
-        if not (math.isfinite(reset_noise) and reset_noise >= 0):
-            raise ValueError(f"reset_noise must be finite and >= 0, got {reset_noise}")
+        check_env_args(obs, OBS_MODES, render_mode, self.metadata["render_modes"], reset_noise)
         self.params = PendulumParams(m=m, l=l, g=g, mu=mu, dt=dt, max_torque=max_torque)
         self.obs_mode: ObsMode = obs
         self.reset_noise = float(reset_noise)

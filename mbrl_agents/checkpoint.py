@@ -39,6 +39,8 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
+from mbrl_agents.configs import plain
+
 #: Files of a checkpoint folder.
 AGENT, BUFFERS, STATE = "agent.zip", "buffers.npz", "state.json"
 _BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
@@ -228,7 +230,7 @@ def _callback_state(cb: BaseCallback) -> dict[str, Any]:
     for name in ("evaluations_timesteps", "evaluations_length", "last_mean_reward", "best_mean_reward",
                  "episodes"):
         if hasattr(cb, name):
-            out[name] = _plain_value(getattr(cb, name))
+            out[name] = plain(getattr(cb, name))
     if hasattr(cb, "evaluations_results"):
         out["evaluations_results"] = [np.asarray(r, dtype=float).tolist() for r in cb.evaluations_results]
     return out
@@ -239,16 +241,6 @@ def _restore_callback(cb: BaseCallback, saved: dict[str, Any]) -> None:
     for name, value in saved.items():
         if name != "n_calls":
             setattr(cb, name, value)
-
-
-def _plain_value(value: Any) -> Any:
-    if isinstance(value, (list, tuple)):
-        return [_plain_value(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    return value
 
 
 class CheckpointOnRollout(BaseCallback):

@@ -41,13 +41,16 @@ def build_config(cls: type[C], values: Mapping[str, Any], what: str) -> C:
 
 
 def plain(value: Any) -> Any:
-    """``value`` as JSON/YAML-safe data: tuples to lists, mappings to dicts, numpy scalars to numbers."""
+    """``value`` as JSON/YAML-safe data: tuples and arrays to lists, mappings to dicts, numpy scalars
+    to numbers."""
     if isinstance(value, Mapping):
         return {str(k): plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [plain(v) for v in value]
     if isinstance(value, np.generic):
         return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
     return value
 
 

@@ -180,23 +180,11 @@ def test_observation_modes_and_state_diff() -> None:
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"obs": "trig"}])
-def test_env_model_reproduces_step(kwargs: dict) -> None:
-    """As tests/test_oracle.py does for the other envs: the oracles' model is the env's step."""
-    env = gym.make(ENV_ID, **kwargs)
-    obs, _ = env.reset(seed=0)
-    env.action_space.seed(0)
-    model = env_model(env)
+def test_env_model_dimensions_and_bounds(kwargs: dict) -> None:
+    """That the exact model reproduces ``step`` is tests/test_oracle.py's, for every env."""
+    model = env_model(gym.make(ENV_ID, **kwargs))
     assert model.state_dim == 4 and model.action_low.tolist() == [-10.0]
     assert model.action_high.tolist() == [10.0]
-    x = model.state_from_obs(torch.as_tensor(obs, dtype=torch.float64))
-    for _ in range(40):
-        a = env.action_space.sample()
-        obs, r, *_ = env.step(a)
-        u = torch.as_tensor(a, dtype=torch.float64)
-        assert float(model.reward(x, u)) == pytest.approx(r, rel=1e-5, abs=1e-5)
-        x = model.dynamics(x, u)
-        x_obs = model.state_from_obs(torch.as_tensor(obs, dtype=torch.float64))
-        assert torch.allclose(model.state_diff(x, x_obs), torch.zeros_like(x), atol=1e-5)
 
 
 def test_same_seed_same_episode_and_reset_distribution() -> None:

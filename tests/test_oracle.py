@@ -20,14 +20,17 @@ from mbrl_agents.training import TrainConfig, main, train
 
 @pytest.mark.parametrize("env_id, kwargs", [("mbrl/PendulumSwingUp-v0", {}),
                                             ("mbrl/PendulumSwingUp-v0", {"obs": "angle"}),
-                                            ("mbrl/LinearQuadratic-v0", {}), ("Pendulum-v1", {})])
+                                            ("mbrl/LinearQuadratic-v0", {}), ("Pendulum-v1", {}),
+                                            ("mbrl/CartPoleSwingUp-v0", {}),
+                                            ("mbrl/CartPoleSwingUp-v0", {"obs": "trig"})])
 def test_env_model_reproduces_step(env_id: str, kwargs: dict) -> None:
     env = gym.make(env_id, **kwargs)
     obs, _ = env.reset(seed=0)
     env.action_space.seed(0)
     model = env_model(env)
     x = model.state_from_obs(torch.as_tensor(obs, dtype=torch.float64))
-    for _ in range(60):
+    assert env.spec is not None and env.spec.max_episode_steps is not None
+    for _ in range(min(60, env.spec.max_episode_steps)):  # within one episode (the cart-pole's is 40)
         a = env.action_space.sample()
         obs, r, *_ = env.step(a)
         u = torch.as_tensor(a, dtype=torch.float64)

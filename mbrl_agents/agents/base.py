@@ -60,6 +60,7 @@ from mbrl_agents.models.world_model import WorldModel
 from mbrl_agents.threads import ThreadScope, resolve_threads, torch_threads
 
 SelfLoad = TypeVar("SelfLoad", bound="SafeLoad")
+M = TypeVar("M")
 
 
 class PlanningError(RuntimeError):
@@ -253,6 +254,13 @@ class PlannerPolicy(BasePolicy):
     def model(self) -> ForwardModel:
         """The forward model (the world model's)."""
         return self.world_model.model
+
+    def model_as(self, cls: type[M]) -> M:
+        """The forward model, checked to be a ``cls`` (for agents built on one kind of model)."""
+        model = self.world_model.model
+        if not isinstance(model, cls):
+            raise TypeError(f"{type(self).__name__} plans on a {cls.__name__}, got {type(model).__name__}")
+        return model
 
     @property
     def known_reward(self) -> RewardFn | None:

@@ -1,6 +1,6 @@
 """The forward models the agents build, from plain settings: defaults and one table of builders.
 
-An agent names its model by kind (``"ensemble"``, ``"gp"``, ``"linear"``) and passes plain
+An agent that can be told which model to plan on (iLQR: ``"ensemble"`` or ``"gp"``) passes plain
 overrides (JSON-safe, as SB3 saves them); :func:`build_forward_model` turns them into the model.
 """
 
@@ -16,7 +16,6 @@ from mbrl_agents.configs import build_config
 from mbrl_agents.models.base import ForwardModel
 from mbrl_agents.models.ensemble import EnsembleConfig, GaussianEnsemble
 from mbrl_agents.models.gp import GPConfig, GPDynamics
-from mbrl_agents.models.linear import LinearModel
 
 #: The ensemble the agents use unless told otherwise: PETS' 5 members, but 3 x 64 units (the
 #: pendulums need no more, and every unit costs planning time), and minibatches of 32 with up to
@@ -54,14 +53,9 @@ def _gp(obs_dim: int, act_dim: int, overrides: dict[str, Any], seed: int,
     return GPDynamics(obs_dim, act_dim, build_config(GPConfig, overrides, "GP"))
 
 
-def _linear(obs_dim: int, act_dim: int, overrides: dict[str, Any], seed: int,
-            device: torch.device) -> ForwardModel:
-    return LinearModel(**overrides)
-
-
 #: ``kind -> builder(obs_dim, act_dim, overrides, seed, device)``.
 FORWARD_MODELS: dict[str, Callable[[int, int, dict[str, Any], int, torch.device], ForwardModel]] = {
-    "ensemble": _ensemble, "gp": _gp, "linear": _linear,
+    "ensemble": _ensemble, "gp": _gp,
 }
 
 

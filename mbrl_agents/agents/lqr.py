@@ -20,7 +20,6 @@ import torch
 from torch import Tensor
 
 from mbrl_agents.agents.base import ModelBasedAlgorithm, PlannerPolicy, PlanningError
-from mbrl_agents.agents.forward_models import build_forward_model
 from mbrl_agents.control import quadratize
 from mbrl_agents.control.lqr import finite_horizon_lqr, infinite_horizon_lqr
 from mbrl_agents.models.linear import LinearModel
@@ -79,17 +78,12 @@ class LQRPolicy(PlannerPolicy):
         self._t: Tensor | None = None
 
     def _build_model(self) -> LinearModel:
-        model = build_forward_model("linear", self.obs_dim, self.act_dim, {"ridge": self.ridge},
-                                    self.seed_value, self.device)
-        assert isinstance(model, LinearModel)
-        return model
+        return LinearModel(ridge=self.ridge)
 
     @property
     def linear(self) -> LinearModel:
         """The fitted linear model (the world model's forward model)."""
-        model = self.world_model.model
-        assert isinstance(model, LinearModel)
-        return model
+        return self.model_as(LinearModel)
 
     def reset_planner(self) -> None:
         pass  # the step counters stay: a refit mid-episode keeps the time index

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from mbrl_agents.agents.base import ModelBasedAlgorithm, MPCPolicy
-from mbrl_agents.agents.forward_models import DEFAULT_ENSEMBLE, build_forward_model, ensemble_overrides
+from mbrl_agents.agents.forward_models import DEFAULT_ENSEMBLE, ensemble_config, ensemble_overrides
 from mbrl_agents.configs import build_config
 from mbrl_agents.control import CEMConfig, ICEMConfig, MPPIConfig, cem, icem, mppi
 from mbrl_agents.control.mpc import MPC, MPCConfig
@@ -62,17 +62,13 @@ class PETSPolicy(MPCPolicy):
         self._rows = [0]  # a list: assigning an attribute of an nn.Module costs ~10 us per model step
 
     def _build_model(self) -> GaussianEnsemble:
-        model = build_forward_model("ensemble", self.obs_dim, self.act_dim, self.ensemble_overrides,
-                                    self.seed_value, self.device)
-        assert isinstance(model, GaussianEnsemble)
-        return model
+        return GaussianEnsemble(self.obs_dim, self.act_dim,
+                                ensemble_config(self.ensemble_overrides, self.seed_value, self.device))
 
     @property
     def ensemble(self) -> GaussianEnsemble:
         """The probabilistic ensemble (the world model's forward model)."""
-        model = self.world_model.model
-        assert isinstance(model, GaussianEnsemble)
-        return model
+        return self.model_as(GaussianEnsemble)
 
     def _new_mpc(self) -> MPC:
         # iCEM's shifted elites warm-start the next decision beside the shifted plan

@@ -305,8 +305,7 @@ def run_ray(runs: Sequence[RunSpec], out: Path, address: str | None = None, num_
     address = address or os.environ.get("RAY_ADDRESS")
     started = not ray.is_initialized()
     if started:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False,
-                 runtime_env={"env_vars": RUN_ENV})
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
 
     @ray.remote(num_cpus=num_cpus, num_gpus=num_gpus)
     def task(command: list[str], log: str) -> int:
