@@ -18,15 +18,16 @@ if TYPE_CHECKING:
     from importlib.machinery import ModuleSpec
     from types import ModuleType
 
-    from mbrl_agents.agents import ILQR, LQR, MBPO, PETS
+    from mbrl_agents.agents import ILQR, LQR, MBPO, PETS, PILCO
 
 __version__ = "0.1.0"
 
-__all__ = ["ILQR", "LQR", "MBPO", "PETS", "__version__"]
+__all__ = ["ILQR", "LQR", "MBPO", "PETS", "PILCO", "__version__"]
 
 #: Lazily imported attributes: name -> module that defines it.
 _LAZY: dict[str, str] = {"ILQR": "mbrl_agents.agents", "LQR": "mbrl_agents.agents",
-                         "MBPO": "mbrl_agents.agents", "PETS": "mbrl_agents.agents"}
+                         "MBPO": "mbrl_agents.agents", "PETS": "mbrl_agents.agents",
+                         "PILCO": "mbrl_agents.agents"}
 
 
 def __getattr__(name: str) -> Any:

@@ -26,6 +26,7 @@ from torch import nn
 import envs  # noqa: F401  - registers the mbrl/ env ids (the YAML files name them)
 from mbrl_agents.agents import ILQR, LQR, PETS, CEMOracle, ILQROracle, RandomAgent
 from mbrl_agents.agents.mbpo import MBPO
+from mbrl_agents.agents.pilco import PILCO
 
 #: Hyper-parameter keys that are not constructor arguments but are understood by the trainer.
 SPECIAL_KEYS: frozenset[str] = frozenset({"n_timesteps", "n_envs", "noise_type", "noise_std"})
@@ -235,3 +236,4 @@ register_algo("lqr", LQR, "lqr.yml")
 register_algo("ilqr", ILQR, "ilqr.yml")
 register_algo("pets", PETS, "pets.yml")
 register_algo("mbpo", MBPO, "mbpo.yml")
+register_algo("pilco", PILCO, "pilco.yml")

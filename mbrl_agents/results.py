@@ -294,7 +294,8 @@ def keep_history(old: str | None, generated: str) -> str:
     """
     if old is None:
         return generated
-    i = old.find(f"\n{HISTORY_HEADING}\n")
+    text = "\n" + old  # a file that is nothing but its history starts with the heading
+    i = text.find(f"\n{HISTORY_HEADING}\n")
     if i < 0:
         return generated
-    return generated.rstrip("\n") + "\n" + old[i:]
+    return generated.rstrip("\n") + "\n" + text[i:]

@@ -308,6 +308,9 @@ def train(config: TrainConfig) -> dict[str, Any]:
         "final_return_mean": records[-1]["return_mean"],
         "final_return_std": records[-1]["return_std"],
     }
+    extras = getattr(model, "summary_extras", None)
+    if callable(extras):  # an agent's own per-run records (PILCO: predicted vs realised cost per episode)
+        summary.update(extras())
     if config.json_summary:
         path = Path(config.json_summary)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -35,7 +35,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from mbrl_agents.comparison.report import env_figures, score_statistics  # noqa: E402
+from mbrl_agents.comparison.report import env_figures, pilco_cost_figure, score_statistics  # noqa: E402
 from mbrl_agents.comparison.sweep import BACKENDS, SweepConfig, SweepError, run_sweep  # noqa: E402
 from mbrl_agents.results import (  # noqa: E402
     csv_rows,
@@ -135,6 +135,9 @@ def report(args: argparse.Namespace) -> int:
         plot_curves(summaries, folder / "curves.png", limits)
     references = {e: r for e, r in {**reference_file(), **refs}.items() if e not in UNSCORED}
     figures = env_figures(summaries, folder, references, limits) if has_curves else []
+    costs = pilco_cost_figure(summaries, folder)
+    if costs is not None:
+        figures.append(costs)
     statistics, data = score_statistics(summaries, references, folder)
     if data:
         (folder / "stats.json").write_text(json.dumps(data, indent=2) + "\n")

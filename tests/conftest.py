@@ -2,6 +2,23 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from pathlib import Path
+
+import pytest
 import torch
 
 torch.set_num_threads(1)
+
+
+def assert_scalar_tags(log_dir: Path, keys: Iterable[str]) -> None:
+    """The one TensorBoard run under ``log_dir`` has a scalar for every key."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (run,) = list(log_dir.iterdir())
+    acc = EventAccumulator(str(run))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    missing = [k for k in keys if k not in tags]
+    if missing:
+        pytest.fail(f"{missing} missing from {sorted(tags)}")

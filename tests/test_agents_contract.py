@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import assert_scalar_tags
 from stable_baselines3.common.callbacks import (
     CallbackList,
     CheckpointCallback,
@@ -24,7 +25,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 import mbrl_agents
-from mbrl_agents.agents import ILQR, LQR, MBPO, PETS, PlanningError
+from mbrl_agents.agents import ILQR, LQR, MBPO, PETS, PILCO, PlanningError
 
 TINY_ENSEMBLE = {"members": 2, "hidden": (16, 16), "epochs": 3}
 #: (class, env id, tiny hyper-parameters): one fit at 60 steps, planned steps after it
@@ -42,6 +43,9 @@ ALL_AGENTS: dict[str, tuple[type[Any], str, dict[str, Any]]] = {
     "mbpo": (MBPO, "Pendulum-v1", {"learning_starts": 30, "model_train_freq": 20, "gradient_steps": 1,
                                    "batch_size": 16, "rollouts_per_step": 8, "ensemble": TINY_ENSEMBLE,
                                    "policy_kwargs": {"net_arch": [16, 16]}}),
+    # 40-step episodes: one random episode, then the optimised policy (3 L-BFGS evaluations)
+    "pilco": (PILCO, "mbrl/CartPoleSwingUp-v0", {"horizon": 5, "n_basis": 5, "max_evaluations": 3,
+                                                 "restarts": 0, "time_budget_s": 600.0}),
 }
 STEPS = 60
 
@@ -224,17 +228,11 @@ def test_two_parallel_envs(name: str) -> None:
 
 
 def test_tensorboard_gets_sb3_model_and_plan_keys(tmp_path: Path) -> None:
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
     agent = make("pets", tensorboard_log=str(tmp_path))
     agent.learn(400, log_interval=1, tb_log_name="pets")
-    (run,) = list(tmp_path.iterdir())
-    acc = EventAccumulator(str(run))
-    acc.Reload()
-    tags = set(acc.Tags()["scalars"])
-    for key in ("rollout/ep_rew_mean", "time/fps", "model/train_loss", "model/holdout_nll",
-                "model/holdout_mse", "plan/decision_ms", "plan/iterations", "plan/predicted_return"):
-        assert key in tags, f"{key} missing from {sorted(tags)}"
+    assert_scalar_tags(tmp_path, ("rollout/ep_rew_mean", "time/fps", "model/train_loss", "model/holdout_nll",
+                                  "model/holdout_mse", "plan/decision_ms", "plan/iterations",
+                                  "plan/predicted_return"))
 
 
 def test_a_diverging_model_gives_a_clear_error(trained: tuple[str, Any],

@@ -93,3 +93,5 @@ def test_keep_history_carries_the_hand_written_section_over() -> None:
     assert keep_history(old, "# mbrl\n\nnew table\n") == expected
     assert keep_history(None, "new\n") == "new\n"
     assert keep_history("# no history here\n", "new\n") == "new\n"
+    # a README begun by hand with only its history (before the first report)
+    assert keep_history("## History\n\n- first\n", "# t\n") == "# t\n\n## History\n\n- first\n"

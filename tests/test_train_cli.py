@@ -44,7 +44,12 @@ SMOKE: dict[str, tuple[str, list[str]]] = {
     "mbpo": (SWING_UP, ["--total-timesteps", "100", "--hyperparams", "learning_starts=40",
                         "model_train_freq=50", "rollouts_per_step=10", "gradient_steps=1", "batch_size=32",
                         "rollout_length=1", TINY_ENSEMBLE]),
+    # PILCO's cart-pole: one random 40-step episode, then one with the optimised policy
+    "pilco": ("mbrl/CartPoleSwingUp-v0", ["--total-timesteps", "80", "--hyperparams", "horizon=5",
+                                          "n_basis=5", "max_evaluations=3"]),
 }
+#: What an agent may add to the summary (``summary_extras``).
+EXTRA_SUMMARY_KEYS = {"pilco": {"pilco_cost_history", "pilco_searches"}}
 
 
 def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
@@ -73,7 +78,7 @@ def test_smoke_run_writes_summary_and_tensorboard(algo: str, tmp_path: Path) -> 
                  str(summary_path), "--save-path", str(tmp_path / "model"), *args], tmp_path)
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(summary_path.read_text())
-    assert set(summary) == SUMMARY_KEYS
+    assert set(summary) == SUMMARY_KEYS | EXTRA_SUMMARY_KEYS.get(algo, set())
     assert (summary["algo"], summary["env"], summary["seed"]) == (algo, env_id, 1)
     budget = int(args[args.index("--total-timesteps") + 1])
     assert summary["total_timesteps"] == budget

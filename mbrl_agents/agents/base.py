@@ -325,7 +325,7 @@ class PlannerPolicy(BasePolicy):
     def _act(self, obs: Tensor, starts: Tensor) -> Tensor:
         if not bool(torch.isfinite(obs).all()):
             raise ValueError("predict got a non-finite observation")
-        if not self.fitted:  # nothing to plan with yet: act as during the random warm-up
+        if not self.ready:  # nothing to plan with yet: act as during the random warm-up
             low, high = self.u_low.to(obs), self.u_high.to(obs)
             draw = torch.rand(obs.shape[0], self.act_dim, generator=self.generator, device=self.device)
             self.last_plan = {}
@@ -534,6 +534,10 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
             raise ValueError(f"need refit_every >= 1 and learning_starts >= 0, got {refit_every}, "
                              f"{learning_starts}")
         policy_class = policy if isinstance(policy, type) else self.policy_class_default
+        if isinstance(env, str):
+            env = gym.make(env)
+        if env is not None:
+            check_spaces(env.observation_space, env.action_space, type(self).__name__)
         super().__init__(
             policy_class, env,  # type: ignore[arg-type]
             learning_rate=0.0, buffer_size=buffer_size, learning_starts=learning_starts, batch_size=256,
@@ -623,6 +627,23 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
         return ["policy"], []
 
 
+def check_spaces(observation_space: spaces.Space[Any], action_space: spaces.Space[Any], who: str) -> None:
+    """One clear error for spaces a model-based agent cannot learn on.
+
+    Raises:
+        ValueError: for anything but a flat (1-D) Box observation and a Box action space.
+    """
+    if not isinstance(action_space, spaces.Box):
+        raise ValueError(f"{who} needs a continuous Box action space, got {action_space} "
+                         f"({type(action_space).__name__})")
+    if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
+        raise ValueError(f"{who} needs an action space with finite bounds (the action limits, e.g. "
+                         f"PILCO's u_max), got {action_space}; wrap the env in one with explicit limits")
+    if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
+        raise ValueError(f"{who} needs a flat Box observation space (a vector), got {observation_space}; "
+                         f"discrete, dict and image observations are not supported")
+
+
 def _box_spec(space: spaces.Space[Any]) -> dict[str, Any]:
     if not isinstance(space, spaces.Box):
         raise ValueError(f"model-based agents need Box spaces, got {type(space).__name__}")
@@ -689,5 +710,6 @@ def _zip_data(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
 
 
 __all__ = ["MPCPolicy", "ModelBasedAlgorithm", "PlannerPolicy", "PlanningError", "SafeLoad",
-           "buffer_transitions", "env_functions", "env_identity", "fit_and_log", "make_world_model",
+           "buffer_transitions", "check_spaces", "env_functions", "env_identity", "fit_and_log",
+           "make_world_model",
            "safe_load_objects", "spaces_spec"]

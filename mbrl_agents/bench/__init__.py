@@ -61,6 +61,7 @@ from mbrl_agents.bench import (
     models_ensemble,
     models_gp,
     peers,
+    pilco,
     sampling,
     threads,
 )
@@ -75,6 +76,7 @@ SECTIONS: dict[str, Section] = {s.name: s for s in (
     Section("peers", peers.bench_peers, peers.REPORT_FIELDS),
     Section("models_ensemble", models_ensemble.bench_models_ensemble, models_ensemble.REPORT_FIELDS),
     Section("models_gp", models_gp.bench_models_gp, models_gp.REPORT_FIELDS),
+    Section("pilco", pilco.bench_pilco, pilco.REPORT_FIELDS),
     Section("agents", agents.bench_agents, agents.REPORT_FIELDS, agents.NOTES),
     Section("threads", threads.bench_threads, threads.REPORT_FIELDS),
     Section("comparison", comparison.bench_comparison, comparison.REPORT_FIELDS),

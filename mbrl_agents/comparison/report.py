@@ -33,6 +33,44 @@ def env_figures(summaries: Sequence[Mapping[str, Any]], folder: Path,
     return paths
 
 
+def pilco_cost_figure(summaries: Sequence[Mapping[str, Any]], folder: Path) -> Path | None:
+    """Writes ``pilco_costs.png``: PILCO's predicted vs realised cost of every episode it ran with an
+    optimised policy, one panel per env, one line pair per seed; None without PILCO runs.
+
+    The predicted cost is the moment-matched expectation the optimiser minimised (summed over the
+    first ``H + 1`` states); the realised one is the same cost of the episode's real states.
+    """
+    runs = [s for s in summaries if s.get("pilco_cost_history")]
+    if not runs:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = sorted({s["env"] for s in runs})
+    fig, axes = plt.subplots(1, len(envs), figsize=(5.0 * len(envs), 3.6), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        for i, s in enumerate(sorted((r for r in runs if r["env"] == env), key=lambda r: r["seed"])):
+            hist = s["pilco_cost_history"]
+            steps = [h["timesteps"] for h in hist]
+            colour = f"C{i}"
+            ax.plot(steps, [h["predicted_cost"] for h in hist], "o--", color=colour, mfc="none",
+                    label=f"seed {s['seed']}: predicted")
+            ax.plot(steps, [h["realised_cost"] for h in hist], "o-", color=colour,
+                    label=f"seed {s['seed']}: realised")
+        ax.set_title(f"PILCO on {env}", fontsize=10)
+        ax.set_xlabel("env steps at the end of the episode")
+        ax.set_ylabel("saturating cost, sum over the horizon")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = folder / "pilco_costs.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def normalised_final_scores(
     summaries: Sequence[Mapping[str, Any]], references: Mapping[str, Mapping[str, Any]]
 ) -> tuple[dict[str, np.ndarray], list[str]]:
@@ -112,4 +150,4 @@ def score_statistics(summaries: Sequence[Mapping[str, Any]], references: Mapping
     return "\n".join(lines) + "\n", data
 
 
-__all__ = ["env_figures", "normalised_final_scores", "score_statistics"]
+__all__ = ["env_figures", "normalised_final_scores", "pilco_cost_figure", "score_statistics"]

@@ -78,6 +78,17 @@ class GPConfig:
     """Lloyd iterations choosing the inducing inputs (0: a random subset of the data)."""
     seed: int = 0
     """Seed of the inducing-input choice."""
+    max_snr: float | None = None
+    """Soft cap on the signal-to-noise ratio ``s_a / sn_a`` (None: none): the fit minimises
+    ``-log ML + curb`` with pilco-matlab's ``hypCurb`` penalty ``sum ((log s - log sn) /
+    log max_snr)^p``, about 0 below the cap and steep above it. For noise-free data (a simulator)
+    the marginal likelihood drives ``sn`` towards the floor, and PILCO's policies then exploit a
+    model that is over-confident between the data; PILCO uses 500."""
+    max_lengthscale_ratio: float | None = None
+    """Soft cap on ``l_ad / std(x_d)`` (None: none), the same penalty as ``max_snr`` (PILCO: 100):
+    a length-scale far beyond the data's spread switches an input off for good."""
+    curb_power: int = 30
+    """The (even) power ``p`` of the penalties."""
 
 
 @dataclass(frozen=True)
@@ -233,8 +244,12 @@ class GaussianProcess:
 
     def __init__(self, config: GPConfig | None = None) -> None:
         self.config = config or GPConfig()
-        if self.config.noise_floor <= 0 or self.config.iterations < 0 or self.config.inducing_points < 1:
-            raise ValueError(f"bad GPConfig {self.config}")
+        c = self.config
+        if c.noise_floor <= 0 or c.iterations < 0 or c.inducing_points < 1:
+            raise ValueError(f"bad GPConfig {c}")
+        if any(v is not None and v <= 1 for v in (c.max_snr, c.max_lengthscale_ratio)) or c.curb_power % 2:
+            raise ValueError(f"GPConfig: max_snr and max_lengthscale_ratio must be > 1 and curb_power even, "
+                             f"got {c}")
         self.X: Tensor | None = None
         self.Y: Tensor | None = None
         self.Z: Tensor | None = None
@@ -380,6 +395,19 @@ class GaussianProcess:
         trace = -0.5 * (N * sf2 / sn2 - (A * A).sum((-1, -2)))
         return (lml + trace).sum()
 
+    def curb(self) -> Tensor:
+        """The hyper-parameter penalty of ``max_snr`` / ``max_lengthscale_ratio`` (scalar; 0 without)."""
+        c = self.config
+        ll, lsf2, lsn2 = self.parameters()
+        pen = ll.new_zeros(())
+        if c.max_snr is not None:
+            pen = pen + ((0.5 * (lsf2 - lsn2)) / math.log(c.max_snr)).pow(c.curb_power).sum()
+        if c.max_lengthscale_ratio is not None:
+            X, _ = self._data()
+            log_sx = X.std(0).clamp_min(1e-6).log()
+            pen = pen + ((ll - log_sx) / math.log(c.max_lengthscale_ratio)).pow(c.curb_power).sum()
+        return pen
+
     def _sparse_factors(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """``Lu = chol(K_uu)``, ``A = Lu^-1 K_uf / sn``, ``LB = chol(I + A A^T)``, ``c = LB^-1 A y / sn``."""
         X, Y = self._data()
@@ -416,13 +444,14 @@ class GaussianProcess:
         N = self._data()[0].shape[0]
         with torch.no_grad():
             before = float(self.log_marginal_likelihood())
+            before_objective = before - float(self.curb())
         start = [p.detach().clone() for p in params]
         evaluations = 0
 
         def loss() -> Tensor:
             nonlocal evaluations
             evaluations += 1
-            return -self.log_marginal_likelihood() / N
+            return (self.curb() - self.log_marginal_likelihood()) / N
 
         c = self.config
         if c.iterations > 0:
@@ -453,9 +482,10 @@ class GaussianProcess:
         try:
             with torch.no_grad():
                 after = float(self.log_marginal_likelihood())
+                after_objective = after - float(self.curb())
         except torch.linalg.LinAlgError:
-            after = -math.inf
-        if not math.isfinite(after) or after < before:
+            after = after_objective = -math.inf
+        if not math.isfinite(after_objective) or after_objective < before_objective:
             self.log_lengthscales, self.log_signal_var, self.log_noise_var = start
             after = before
         self._cache = None

@@ -37,7 +37,7 @@ hyper-parameters (when they require grad); first derivatives only.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import torch
 from torch import Tensor
@@ -45,6 +45,15 @@ from torch.autograd.function import once_differentiable
 
 if TYPE_CHECKING:  # types only: gp imports this module (GaussianProcess.moment_match), not the reverse
     from mbrl_agents.models.gp import GaussianProcess, GPPosterior
+
+
+class HasPosterior(Protocol):
+    """Anything in the GP's support form (:class:`~mbrl_agents.models.gp.GPPosterior`)."""
+
+    def posterior(self) -> GPPosterior:
+        """The support inputs, weights and kernel hyper-parameters."""
+        ...
+
 
 _BUFFER_ELEMENTS = 2**17
 """Size of the ``(chunk, M, M)`` work buffer of :func:`_pair_sums` (1 MiB in float64): the batch is
@@ -353,19 +362,26 @@ class _MomentMatch(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, m: Tensor, S: Tensor, c: dict[str, Any],
-                beta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``mean (E, Bt)``, ``cov (E, E, Bt)`` (without the constant diagonal) and ``io (Bt, D, E)``."""
+                beta: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``mean (E, Bt)``, ``cov (E, E, Bt)`` (without the constant diagonal), ``io (Bt, D, E)``
+        and ``V (E, Bt, D)`` (``Sigma^-1 io``, transposed)."""
         f = _forward(c, beta, m, S, "jacobians")
-        ctx.c, ctx.f = c, f
-        return f["mean"], f["cov"], f["io"]
+        # outputs go through save_for_backward: kept on ctx as attributes they would form a
+        # reference cycle (output -> grad_fn -> ctx -> output) that leaks every graph
+        ctx.c = c
+        ctx.f = {k: v for k, v in f.items() if k not in ("mean", "cov", "io", "V")}
+        ctx.save_for_backward(f["mean"], f["V"])
+        return f["mean"], f["cov"], f["io"], f["V"]
 
     @staticmethod
     @once_differentiable
-    def backward(ctx: Any, g_mean: Tensor, g_cov: Tensor, g_io: Tensor) -> tuple[Tensor | None, ...]:
+    def backward(ctx: Any, g_mean: Tensor, g_cov: Tensor, g_io: Tensor,
+                 g_V: Tensor) -> tuple[Tensor | None, ...]:
         c, f = ctx.c, ctx.f
+        mean, V = ctx.saved_tensors
         E, iell = c["E"], c["iell"]  # iell (E, 1, D, 1)
-        mean, S, inn, inv, t = f["mean"], f["S"], f["inn"], f["inv"], f["t"]
-        lb, V, T = f["lb"], f["V"], f["T"]
+        S, inn, inv, t = f["S"], f["inn"], f["inv"], f["t"]
+        lb, T = f["lb"], f["T"]
         za, zb, zaT, zbT = f["za"], f["zb"], f["zaT"], f["zbT"]
 
         # cov = s[pair] - mean mean^T
@@ -385,7 +401,7 @@ class _MomentMatch(torch.autograd.Function):
         g_logk = torch.zeros_like(lb).index_add_(0, ia, g_u).index_add_(0, ib, g_v)  # (E, Bt, M)
 
         # mean and io: io = S V^T, V = w o iell, w = t lb, lb = exp(e) beta, mean = sum lb
-        g_Vt = S.transpose(-1, -2) @ g_io  # (Bt, D, E)
+        g_Vt = S.transpose(-1, -2) @ g_io + g_V.permute(1, 2, 0)  # (Bt, D, E)
         g_S = g_io @ V.permute(1, 0, 2)  # (Bt, D, D)
         g_w = g_Vt.permute(2, 0, 1) * iell[..., 0]  # (E, Bt, D)
         g_lb = g_mean[..., None] + (g_w[..., None, :] @ t)[..., 0, :]  # (E, Bt, M)
@@ -402,19 +418,28 @@ class _MomentMatch(torch.autograd.Function):
 
 
 def moment_match(
-    gp: GaussianProcess, mu: Tensor, Sigma: Tensor, include_noise: bool = True
+    gp: GaussianProcess | HasPosterior, mu: Tensor, Sigma: Tensor, include_noise: bool = True,
+    io: Literal["cov", "scaled"] = "cov", mean_function: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Exact predictive moments of the GP for a Gaussian input ``x~ ~ N(mu, Sigma)``.
 
     Args:
-        gp: a fitted GP (exact or sparse).
+        gp: a fitted GP (exact or sparse), or anything with its ``posterior()`` (e.g. an RBF
+            network policy in GP form).
         mu: ``(..., D)`` input mean.
         Sigma: ``(..., D, D)`` input covariance (positive semi-definite).
         include_noise: add the noise variances ``sn_a^2`` to the diagonal of ``cov``.
+        io: ``"cov"`` returns ``Cov[x~, y]``; ``"scaled"`` returns ``Sigma^-1 Cov[x~, y] =
+            (Sigma + Lambda)^-1 sum_i beta_i q_i nu_i`` (PILCO's ``V``: well defined for a singular
+            ``Sigma``, and what chains a covariance through a feature map, ``Cov[x, y] ~= Cov[x,
+            x~] V``).
+        mean_function: the moments of the posterior *mean function* ``m(x~)`` only (PILCO's
+            ``gp2``, its RBF policy): ``cov = beta^T Q beta - m m^T`` without the diagonal
+            ``s^2 - tr(W Q) [+ sn^2]``; ``include_noise`` is then ignored.
 
     Returns:
         ``mean (..., E)``, ``cov (..., E, E)`` (symmetric, cross-covariances included) and
-        ``io_cov (..., D, E)`` = Cov[x~, y].
+        ``io_cov (..., D, E)`` = Cov[x~, y] (or ``V``, see ``io``).
 
     Raises:
         ValueError: on mismatched shapes, or a ``Sigma`` that is not positive semi-definite.
@@ -437,14 +462,19 @@ def moment_match(
     if grad and any(x.requires_grad for x in (post.inputs, beta, post.inv_kernel, post.lengthscales,
                                               post.signal_var, post.noise_var)):
         f = _forward(c, beta, m, S, "autograd")
-        mean, cov, io = f["mean"], f["cov"], f["io"]
+        mean, cov, cross, V = f["mean"], f["cov"], f["io"], f["V"]
     elif grad and (m.requires_grad or S.requires_grad):
-        mean, cov, io = _MomentMatch.apply(m, S, c, beta)
+        mean, cov, cross, V = _MomentMatch.apply(m, S, c, beta)
     else:
         f = _forward(c, beta, m, S, "plain")
-        mean, cov, io = f["mean"], f["cov"], f["io"]
-    cov = cov + (c["diag_noise"] if include_noise else c["diag_add"])
+        mean, cov, cross, V = f["mean"], f["cov"], f["io"], f["V"]
+    if io == "scaled":
+        cross = V.permute(1, 2, 0)  # (Bt, D, E)
+    elif io != "cov":
+        raise ValueError(f"io must be 'cov' or 'scaled', got {io!r}")
+    if not mean_function:
+        cov = cov + (c["diag_noise"] if include_noise else c["diag_add"])
     if not batch:
-        return mean[:, 0], cov[..., 0], io[0]
+        return mean[:, 0], cov[..., 0], cross[0]
     return (mean.T.reshape(*batch, E), cov.permute(2, 0, 1).reshape(*batch, E, E),
-            io.reshape(*batch, D, E))
+            cross.reshape(*batch, D, E))

@@ -1,0 +1,165 @@
+"""The PILCO agent beyond SB3's contract (``test_agents_contract.py`` covers that): its tasks, its
+loop, what it logs, and one clear error per bad input."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from conftest import assert_scalar_tags
+from gymnasium import spaces
+
+import envs  # noqa: F401
+from mbrl_agents.agents.base import buffer_transitions
+from mbrl_agents.agents.pilco import PILCO, PILCO_TASKS, PILCODynamics, _task_for
+from mbrl_agents.models.data import DataError, Transitions
+from mbrl_agents.models.gp import GPConfig
+from mbrl_agents.models.pilco import features
+
+TINY: dict[str, Any] = {"horizon": 5, "n_basis": 5, "max_evaluations": 4, "restarts": 1,
+                        "time_budget_s": 600.0}
+
+
+@pytest.mark.parametrize("env_id", PILCO_TASKS)
+def test_shipped_tasks_map_observations_to_states_and_cost_the_tip(env_id: str) -> None:
+    """The task's state is the env's (angles recovered), and its cost is PILCO's tip cost: 0 upright."""
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=0)
+    task = _task_for(env_id, dict(env.spec.kwargs))
+    assert task is not None
+    x = task.state_from_obs(torch.as_tensor(obs, dtype=torch.float64)[None])[0]
+    state = torch.as_tensor(np.asarray(env.unwrapped.state), dtype=torch.float64)
+    wrapped = torch.remainder(state - x + math.pi, 2 * math.pi) - math.pi
+    torch.testing.assert_close(wrapped, torch.zeros_like(wrapped), atol=1e-6, rtol=0)  # float32 observations
+    upright = torch.zeros(task.state_dim, dtype=torch.float64)
+    assert float(task.cost(features(upright[None], task.angle_dims))[0]) == pytest.approx(0.0, abs=1e-12)
+    hanging = upright.clone()
+    hanging[task.angle_dims[0]] = math.pi
+    assert float(task.cost(features(hanging[None], task.angle_dims))[0]) > 0.99
+
+
+def test_cartpole_task_cost_is_the_envs_reward() -> None:
+    """On the cart-pole PILCO's cost is exactly minus the env's reward (same tip distance, width)."""
+    from envs.cartpole_swingup import reward
+
+    task = _task_for("mbrl/CartPoleSwingUp-v0", {})
+    assert task is not None
+    x = torch.randn(200, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 2
+    torch.testing.assert_close(task.cost(features(x, task.angle_dims)), -reward(x, torch.zeros(200, 1)))
+
+
+def test_learns_episodically_logs_and_keeps_the_cost_history(tmp_path: Path) -> None:
+    agent = PILCO("mbrl/CartPoleSwingUp-v0", seed=0, tensorboard_log=str(tmp_path), **TINY)
+    agent.learn(120, tb_log_name="pilco", log_interval=1)  # 1 random episode, 2 optimised ones
+    assert agent.policy.ready and agent._n_updates == 3
+    assert len(agent.cost_history) == 2
+    for row in agent.cost_history:
+        assert row["states"] == 6 and 0 <= row["predicted_cost"] <= 6 and 0 <= row["realised_cost"] <= 6
+    search = agent.policy.last_search
+    assert search["evaluations"] <= 4 and search["optimisation_s"] > 0
+    assert_scalar_tags(tmp_path, ("pilco/expected_cost", "pilco/optimisation_s", "pilco/evaluations",
+                                  "pilco/predicted_cost", "pilco/realised_cost", "model/log_ml_after",
+                                  "model/snr_max", "model/fit_time_s"))
+
+
+def test_the_policy_acts_inside_the_box_and_is_deterministic() -> None:
+    agent = PILCO("mbrl/CartPoleSwingUp-v0", seed=1, **TINY)
+    agent.learn(40)
+    obs = np.random.default_rng(0).normal(size=(50, 4)) * 3
+    a1, _ = agent.predict(obs)
+    a2, _ = agent.predict(obs)
+    np.testing.assert_array_equal(a1, a2)
+    assert np.all(np.abs(a1) <= 10.0) and np.std(a1) > 0
+
+
+def test_optimisation_lowers_the_expected_cost() -> None:
+    agent = PILCO("mbrl/CartPoleSwingUp-v0", seed=0, **{**TINY, "max_evaluations": 15, "restarts": 0})
+    agent.learn(40)
+    search = agent.policy.last_search
+    data = buffer_transitions(agent.replay_buffer, agent.action_space)
+    agent.policy._initialise(data, torch.Generator().manual_seed(123))  # a fresh random policy
+    mu0, S0 = agent.policy.start_distribution(data, agent._buffer_starts(len(data)))
+    with torch.no_grad():
+        fresh = float(agent.policy.trajectory_cost(mu0, S0)[0].sum())
+    assert search["expected_cost"] < fresh - 0.01
+
+
+def test_the_gp_noise_is_kept_above_the_snr_cap() -> None:
+    """A noise-free simulator drives the GP's noise to the floor without the cap (PILCO's hypCurb)."""
+    agent = PILCO("mbrl/CartPoleSwingUp-v0", seed=0, **TINY)
+    agent.learn(40)
+    gp = agent.policy.dynamics.gp
+    snr = gp.signal_var.sqrt() / gp.noise_var.sqrt()
+    assert float(snr.max()) < 600.0
+
+
+def test_start_distribution_from_the_data_when_the_task_has_none() -> None:
+    agent = PILCO("Pendulum-v1", seed=0, **TINY)
+    env = agent.get_env()
+    data = Transitions(torch.zeros(4, 3, dtype=torch.float64), torch.zeros(4, 1, dtype=torch.float64),
+                       torch.zeros(4, 3, dtype=torch.float64), torch.zeros(4, dtype=torch.float64),
+                       torch.zeros(4, dtype=torch.bool))
+    obs = torch.tensor([[1.0, 0.0, 0.5], [0.0, 1.0, 0.0], [-1.0, 0.0, -0.5], [0.0, 1.0, 0.3]],
+                       dtype=torch.float64)
+    data = Transitions(obs, data.act, obs, data.reward, data.terminated)
+    mean, cov = agent.policy.start_distribution(data, torch.tensor([True, False, True, False]))
+    torch.testing.assert_close(mean, torch.tensor([math.pi / 2, 0.0], dtype=torch.float64))
+    assert env is not None and float(cov[0, 0]) == pytest.approx(float(torch.tensor([0.0, math.pi]).var()))
+
+
+class _Unbounded(gym.Env[np.ndarray, np.ndarray]):
+    observation_space = spaces.Box(-1.0, 1.0, (2,), np.float64)
+    action_space = spaces.Box(-np.inf, np.inf, (1,), np.float64)
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        return np.zeros(2), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        return np.zeros(2), 0.0, False, False, {}
+
+
+def test_bad_inputs_give_one_clear_error_each() -> None:
+    with pytest.raises(ValueError, match="continuous Box action space"):
+        PILCO("CartPole-v1", task={"cost": {"matrix": [[1, 0, 0, 0]], "target": [0], "width": 1}})
+    with pytest.raises(ValueError, match="finite bounds"):
+        PILCO(_Unbounded(), task={"cost": {"matrix": [[1, 0]], "target": [0], "width": 1}})
+    with pytest.raises(ValueError, match="saturating cost"):
+        PILCO("mbrl/LinearQuadratic-v0")
+    with pytest.raises(ValueError, match="unknown PILCO task"):
+        PILCO("mbrl/CartPoleSwingUp-v0", task={"costs": 1})
+    with pytest.raises(ValueError, match="columns"):
+        PILCO("mbrl/CartPoleSwingUp-v0", task={"cost": {"matrix": [[1, 0]], "target": [0], "width": 1}})
+    with pytest.raises(ValueError, match="controller"):
+        PILCO("mbrl/CartPoleSwingUp-v0", controller="mlp")
+    with pytest.raises(ValueError, match="n_random"):
+        PILCO("mbrl/CartPoleSwingUp-v0", n_random=0)
+    # NaNs in the data: the transitions refuse them, naming the column; so does the GP itself
+    obs = torch.zeros(5, 4, dtype=torch.float64)
+    obs[2, 1] = float("nan")
+    with pytest.raises(DataError, match=r"non-finite values .* obs\[:, 1\]"):
+        Transitions(obs, torch.zeros(5, 1, dtype=torch.float64), torch.zeros(5, 4, dtype=torch.float64),
+                    torch.zeros(5, dtype=torch.float64), torch.zeros(5, dtype=torch.bool))
+    task = _task_for("mbrl/CartPoleSwingUp-v0", {})
+    assert task is not None
+    model = PILCODynamics(task, 1, GPConfig(max_snr=500.0))
+    with pytest.raises(DataError, match="non-finite"):
+        model.gp.fit(torch.cat((obs, torch.zeros(5, 2, dtype=torch.float64)), 1),
+                     torch.zeros(5, 4, dtype=torch.float64))
+
+
+def test_a_custom_task_on_an_env_without_a_shipped_one() -> None:
+    """LQ system: the cost on the raw state (no angles), start from the data."""
+    env = gym.make("mbrl/LinearQuadratic-v0")
+    n = env.observation_space.shape[0]
+    agent = PILCO(env, seed=0, controller="linear", n_random=1,
+                  task={"cost": {"matrix": np.eye(n).tolist(), "target": [0.0] * n, "width": 3.0}},
+                  **{k: v for k, v in TINY.items() if k != "n_basis"})
+    steps = env.spec.max_episode_steps
+    agent.learn(2 * steps)
+    assert agent.policy.ready and np.isfinite(agent.policy.last_search["expected_cost"])
