@@ -5,7 +5,7 @@ Notation: ``x (n,)`` the state, with the angle dims ``A`` (radians, unwrapped) a
 policy and the GP see; ``u (m,)`` the action; ``x~ = [f; u] (F + m,)`` the GP's input; ``delta =
 x' - x (n,)`` its output. A Gaussian is ``(mean, cov)``; "``V`` of ``y`` w.r.t. ``z``" is
 ``Cov[z]^-1 Cov[z, y]``, PILCO's way of chaining input-output covariances through a non-linear map:
-``Cov[x, y] ~= Cov[x, z] V`` (exact when ``y`` is linear in a Gaussian ``z``).
+``Cov[x, y] ~= Cov[x, z] V`` (exact when ``x`` and ``z`` are jointly Gaussian).
 
 One step of :func:`propagate` (Deisenroth & Rasmussen 2011; Deisenroth's thesis, sec. 3.5):
 
@@ -15,11 +15,14 @@ One step of :func:`propagate` (Deisenroth & Rasmussen 2011; Deisenroth's thesis,
     x~ = [f; u] -> delta: moment matching of the GP, its V  (:func:`~.moment_matching.moment_match`)
     mu' = mu + E[delta],  S' = S + Cov[delta] + C + C^T,  C = Cov[x, x~] V_gp
 
-The features, the saturation and the saturating cost are exact for a Gaussian input (they are
-sums of sines of Gaussians: ``E[sin z] = exp(-var / 2) sin(mean)``); the RBF policy and the GP are
-exact moment matching; only the chaining ``Cov[x, y] ~= Cov[x, z] V`` and the projection of every
-step onto a Gaussian are approximations (PILCO's). ``tests/test_pilco_moments.py`` checks every
-piece against 10^5 Monte-Carlo samples and the trajectory's gradient against finite differences.
+The features and the saturation are exact for a Gaussian input (sums of sines of Gaussians:
+``E[sin z] = exp(-var / 2) sin(mean)``); the RBF policy, the GP and the saturating cost are exact
+for a Gaussian input too. PILCO's approximations are to treat what each stage passes on (the
+features, the actions, the GP's input) as Gaussian with those exact moments, and so the chaining
+``Cov[x, y] ~= Cov[x, z] V`` and the projection of every step onto a Gaussian.
+``tests/test_pilco_moments.py`` checks every piece against 10^5 Monte-Carlo samples, steps against
+Monte Carlo that re-fits a Gaussian after every stage, and the trajectory's gradient against
+finite differences.
 """
 
 from __future__ import annotations
