@@ -39,6 +39,20 @@ def ops(x: np.ndarray | torch.Tensor) -> Any:
     return _TORCH_OPS if isinstance(x, torch.Tensor) else _NUMPY_OPS
 
 
+def check_params(params: object, positive: Sequence[str] = (), nonnegative: Sequence[str] = ()) -> None:
+    """Checks the named float fields of a parameter dataclass: finite and ``> 0`` / ``>= 0``.
+
+    Raises:
+        ValueError: naming the class, the field and its value.
+    """
+    who = type(params).__name__
+    for names, ok, bound in ((positive, lambda v: v > 0, "> 0"), (nonnegative, lambda v: v >= 0, ">= 0")):
+        for name in names:
+            value = getattr(params, name)
+            if not (math.isfinite(value) and ok(value)):
+                raise ValueError(f"{who}.{name} must be finite and {bound}, got {value}")
+
+
 def validate_action(action: object, space: spaces.Space[Any]) -> np.ndarray:
     """Checks an action against a Box action space and returns it as a float64 array.
 

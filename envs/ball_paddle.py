@@ -39,7 +39,7 @@ except (ImportError, error.DependencyNotInstalled) as _err:  # gymnasium raises 
         'install it with: pip install "mbrl_agents[mujoco]"'
     ) from _err
 
-from envs._common import Array, validate_action
+from envs._common import Array, check_params, validate_action
 
 ActionMode = Literal["torque", "joint_acc", "opspace_acc"]
 #: The valid ``action_mode`` values.
@@ -132,13 +132,8 @@ class BallPaddleReward:
     """The sparse reward is 1 while alive and the ball's underside is above this (m)."""
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"BallPaddleReward.{f.name} must be finite and >= 0, got {value}")
-        for name in ("height_width", "distance_scale"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"BallPaddleReward.{name} must be > 0, got {getattr(self, name)}")
+        widths = ("height_width", "distance_scale")
+        check_params(self, widths, [f.name for f in fields(self) if f.name not in widths])
 
 
 def _xp(x: Array) -> Any:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from envs._common import Array, EnvModel, check_env_args, ops, validate_action
+from envs._common import Array, EnvModel, check_env_args, check_params, ops, validate_action
 from envs.pendulum_swingup import wrap_angle
 
 ObsMode = Literal["state", "trig"]
@@ -74,12 +74,8 @@ class CartPoleParams:
     """Width of the saturating reward in the tip distance (m), PILCO's ``cost.width``."""
 
     def __post_init__(self) -> None:
-        for name in ("cart_mass", "pole_mass", "pole_length", "g", "dt", "max_force", "reward_width"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"CartPoleParams.{name} must be finite and > 0, got {value}")
-        if not (math.isfinite(self.friction) and self.friction >= 0):
-            raise ValueError(f"CartPoleParams.friction must be finite and >= 0, got {self.friction}")
+        check_params(self, ("cart_mass", "pole_mass", "pole_length", "g", "dt", "max_force", "reward_width"),
+                     ("friction",))
         if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
             raise ValueError(f"CartPoleParams.substeps must be an int >= 1, got {self.substeps!r}")
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from envs._common import Array, EnvModel, check_env_args, ops, validate_action
+from envs._common import Array, EnvModel, check_env_args, check_params, ops, validate_action
 
 ObsMode = Literal["sincos", "angle"]
 OBS_MODES: tuple[str, ...] = ("sincos", "angle")
@@ -49,12 +49,7 @@ class PendulumParams:
     """Torque limit (N m); below m g l, so the pendulum cannot be lifted straight up."""
 
     def __post_init__(self) -> None:
-        for name in ("m", "l", "g", "dt", "max_torque"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"PendulumParams.{name} must be finite and > 0, got {value}")
-        if not (math.isfinite(self.mu) and self.mu >= 0):
-            raise ValueError(f"PendulumParams.mu must be finite and >= 0, got {self.mu}")
+        check_params(self, ("m", "l", "g", "dt", "max_torque"), ("mu",))
 
 
 def wrap_angle(phi: Array) -> Array:

@@ -23,6 +23,7 @@ the horizon.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 import warnings
@@ -36,6 +37,8 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from torch import Tensor
 
+import envs.cartpole_swingup as cartpole
+import envs.pendulum_swingup as pendulum
 from mbrl_agents.agents.base import (
     ModelBasedAlgorithm,
     PlannerPolicy,
@@ -59,10 +62,6 @@ def _identity(x: Tensor) -> Tensor:
 
 def _difference(a: Tensor, b: Tensor) -> Tensor:
     return a - b
-
-
-def _wrap(a: Tensor) -> Tensor:
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
 @dataclass(frozen=True)
@@ -107,24 +106,6 @@ class PILCOTask:
         return self.state_dim + len(self.angle_dims)
 
 
-def _pendulum_sincos(obs: Tensor) -> Tensor:  # [cos phi, sin phi, phi_dot] -> [phi, phi_dot]
-    return torch.stack((torch.atan2(obs[..., 1], obs[..., 0]), obs[..., 2]), -1)
-
-
-def _angle_first_diff(a: Tensor, b: Tensor) -> Tensor:
-    d = a - b
-    return torch.cat((_wrap(d[..., :1]), d[..., 1:]), -1)
-
-
-def _cartpole_trig(obs: Tensor) -> Tensor:  # [x, x_dot, cos, sin, theta_dot] -> [x, x_dot, theta, theta_dot]
-    return torch.stack((obs[..., 0], obs[..., 1], torch.atan2(obs[..., 3], obs[..., 2]), obs[..., 4]), -1)
-
-
-def _cartpole_diff(a: Tensor, b: Tensor) -> Tensor:
-    d = a - b
-    return torch.cat((d[..., :2], _wrap(d[..., 2:3]), d[..., 3:]), -1)
-
-
 def _tip_cost(length: float, width: float, cart: bool) -> SaturatingCost:
     """The tip's distance to the upright tip: pendulum features ``[phi_dot, sin, cos]`` (tip ``(l
     sin phi, l cos phi)``), cart-pole ``[x, x_dot, theta_dot, sin, cos]`` (tip ``(x - l sin theta,
@@ -144,15 +125,18 @@ def _task_for(env_id: str | None, env_kwargs: dict[str, Any]) -> PILCOTask | Non
         start = ((math.pi, 0.0), (0.05 / math.sqrt(3),) * 2) if env_id != "Pendulum-v1" else (None, None)
         noise = float(env_kwargs.get("reset_noise", 0.05)) / math.sqrt(3)
         std = (noise, noise) if start[1] is not None else None
+        # Pendulum-v1 observes [cos, sin, theta_dot] as the swing-up does in "sincos" mode
+        mode: pendulum.ObsMode = "sincos" if sincos else "angle"
         return PILCOTask(2, (0,), _tip_cost(1.0, 0.5, cart=False),
-                         _pendulum_sincos if sincos else _identity, _angle_first_diff, start[0], std)
+                         functools.partial(pendulum.state_from_observation, mode=mode), pendulum.state_diff,
+                         start[0], std)
     if env_id == "mbrl/CartPoleSwingUp-v0":
         trig = env_kwargs.get("obs", "state") == "trig"
         noise = float(env_kwargs.get("reset_noise", 0.1))
         width = float(env_kwargs.get("reward_width", 0.25))
         return PILCOTask(4, (2,), _tip_cost(float(env_kwargs.get("pole_length", 0.5)), width, cart=True),
-                         _cartpole_trig if trig else _identity, _cartpole_diff, (0.0, 0.0, math.pi, 0.0),
-                         (noise,) * 4)
+                         functools.partial(cartpole.state_from_observation, mode="trig" if trig else "state"),
+                         cartpole.state_diff, (0.0, 0.0, math.pi, 0.0), (noise,) * 4)
     return None
 
 
