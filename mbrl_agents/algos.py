@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from importlib import resources
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import yaml
 from stable_baselines3 import PPO, SAC, TD3
@@ -27,9 +28,10 @@ import envs  # noqa: F401  - registers the mbrl/ env ids (the YAML files name th
 from mbrl_agents.agents import ILQR, LQR, PETS, CEMOracle, ILQROracle, RandomAgent
 from mbrl_agents.agents.mbpo import MBPO
 from mbrl_agents.agents.pilco import PILCO
+from mbrl_agents.autoconfig import AUTO_ALGOS, auto_hyperparams
 
 #: Hyper-parameter keys that are not constructor arguments but are understood by the trainer.
-SPECIAL_KEYS: frozenset[str] = frozenset({"n_timesteps", "n_envs", "noise_type", "noise_std"})
+SPECIAL_KEYS: frozenset[str] = frozenset({"n_timesteps", "n_envs", "noise_type", "noise_std", "_auto"})
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
@@ -55,6 +57,10 @@ class AlgoSpec:
     """The algorithm class: SB3's constructor, ``learn`` and ``predict`` API."""
     hyperparams_file: str | None
     """File name in ``mbrl_agents/hyperparams`` with the per-env defaults, or None for none."""
+    auto: str | None = None
+    """For ``<algo>-auto``: the algorithm whose automatic settings
+    (:func:`~mbrl_agents.autoconfig.auto_hyperparams`) it uses on *every* env, even one with a YAML
+    entry -- how the automatic settings are measured against the tuned ones."""
 
     @property
     def learns(self) -> bool:
@@ -80,13 +86,15 @@ class AlgoSpec:
 ALGOS: dict[str, AlgoSpec] = {}
 
 
-def register_algo(name: str, cls: type[Any], hyperparams_file: str | None = None) -> None:
+def register_algo(name: str, cls: type[Any], hyperparams_file: str | None = None,
+                  auto: str | None = None) -> None:
     """Registers an algorithm under a CLI name.
 
     Args:
         name: the ``--algo`` value, lower case.
         cls: the algorithm class.
         hyperparams_file: a YAML file in ``mbrl_agents/hyperparams`` keyed by env id.
+        auto: see :attr:`AlgoSpec.auto`.
 
     Raises:
         ValueError: if the name is taken by another class.
@@ -94,7 +102,7 @@ def register_algo(name: str, cls: type[Any], hyperparams_file: str | None = None
     existing = ALGOS.get(name)
     if existing is not None and existing.cls is not cls:
         raise ValueError(f"algorithm name {name!r} is already registered for {existing.cls.__name__}")
-    ALGOS[name] = AlgoSpec(name=name, cls=cls, hyperparams_file=hyperparams_file)
+    ALGOS[name] = AlgoSpec(name=name, cls=cls, hyperparams_file=hyperparams_file, auto=auto)
 
 
 def get_algo(name: str) -> AlgoSpec:
@@ -109,22 +117,44 @@ def get_algo(name: str) -> AlgoSpec:
         raise KeyError(f"unknown algo {name!r}; choose from: {', '.join(sorted(ALGOS))}") from None
 
 
-def default_hyperparams(spec: AlgoSpec, env_id: str) -> dict[str, Any]:
-    """The shipped hyper-parameters of an algorithm for an env (``default`` entry as fallback).
+def default_hyperparams(spec: AlgoSpec, env_id: str,
+                        env_kwargs: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The shipped hyper-parameters of an algorithm for an env.
+
+    The env's own YAML entry where there is one; else, for the algorithms of
+    :data:`~mbrl_agents.autoconfig.AUTO_ALGOS`, the ``default`` entry overridden by the settings
+    derived from the env (:func:`~mbrl_agents.autoconfig.auto_hyperparams`, their facts under
+    ``_auto``); else the ``default`` entry. An ``<algo>-auto`` spec gets the derived settings on
+    every env.
 
     Args:
         spec: the algorithm.
         env_id: a Gymnasium id.
+        env_kwargs: the env's constructor arguments (they may change its sizes).
 
     Returns:
         A fresh dict of raw (YAML) values.
     """
+    if spec.auto is not None:
+        return _auto_entry(spec.auto, env_id, env_kwargs)
     if spec.hyperparams_file is None:
         return {}
     text = resources.files("mbrl_agents.hyperparams").joinpath(spec.hyperparams_file).read_text()
     table = yaml.safe_load(text) or {}
-    entry = table.get(env_id, table.get("default", {})) or {}
-    return dict(entry)
+    if env_id in table:
+        return dict(table[env_id] or {})
+    entry = dict(table.get("default", {}) or {})
+    if spec.name in AUTO_ALGOS:
+        entry.update(_auto_entry(spec.name, env_id, env_kwargs))
+    return entry
+
+
+def _auto_entry(algo: str, env_id: str, env_kwargs: Mapping[str, Any] | None) -> dict[str, Any]:
+    env = gym.make(env_id, **dict(env_kwargs or {}))
+    try:
+        return auto_hyperparams(algo, env)
+    finally:
+        env.close()
 
 
 def _schedule(value: Any) -> Any:
@@ -236,4 +266,6 @@ register_algo("lqr", LQR, "lqr.yml")
 register_algo("ilqr", ILQR, "ilqr.yml")
 register_algo("pets", PETS, "pets.yml")
 register_algo("mbpo", MBPO, "mbpo.yml")
+register_algo("pets-auto", PETS, auto="pets")
+register_algo("mbpo-auto", MBPO, auto="mbpo")
 register_algo("pilco", PILCO, "pilco.yml")

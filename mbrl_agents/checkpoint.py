@@ -54,13 +54,21 @@ class RecordResetRNG(gym.Wrapper[Any, Any, Any, Any]):
     def __init__(self, env: gym.Env[Any, Any]) -> None:
         super().__init__(env)
         self.rng_before_reset: dict[str, Any] | None = None
+        self.at_start = False
+        """Whether no step has followed the last reset (the env sits at an episode boundary)."""
 
     def reset(self, **kwargs: Any) -> Any:
         if kwargs.get("seed") is None:
             self.rng_before_reset = _plain_rng(self.unwrapped.np_random)
         else:  # a seeded reset is replayed by its seed
             self.rng_before_reset = {"seed": int(kwargs["seed"])}
-        return super().reset(**kwargs)
+        out = super().reset(**kwargs)
+        self.at_start = True
+        return out
+
+    def step(self, action: Any) -> Any:
+        self.at_start = False
+        return super().step(action)
 
 
 def _plain_rng(rng: np.random.Generator) -> dict[str, Any]:
@@ -269,7 +277,12 @@ class CheckpointOnRollout(BaseCallback):
         model = self.model
         if model.num_timesteps - self.last < self.freq or model._last_obs is None:
             return
-        if not bool(np.all(model._last_episode_starts)):
+        # the envs' own word, not the algorithm's _last_episode_starts: SB3's off-policy algorithms
+        # never update that flag (it stays True), which once checkpointed SAC mid-episode
+        venv = model.get_env()
+        assert venv is not None
+        recorders = [_recorder(e) for e in _dummy(venv).envs]
+        if any(r is None or not r.at_start for r in recorders):
             return
         save_checkpoint(self.folder, model, self.eval_env, self.others,
                         {"last_checkpoint": int(model.num_timesteps)})

@@ -166,12 +166,16 @@ def prepare(config: TrainConfig) -> PreparedRun:
     except KeyError as err:
         raise ConfigError(str(err.args[0])) from None
     check_env_id(config.env)
-    raw = {**default_hyperparams(spec, config.env), **dict(config.hyperparams)}
     try:
         probe = gym.make(config.env, **dict(config.env_kwargs))
     except (TypeError, ValueError) as err:  # a bad --env-kwargs value or name
         kwargs_text = dict(config.env_kwargs)
         raise ConfigError(f"cannot make {config.env} with env_kwargs {kwargs_text}: {err}") from None
+    try:
+        raw = {**default_hyperparams(spec, config.env, config.env_kwargs), **dict(config.hyperparams)}
+    except ValueError as err:  # spaces the automatic settings do not support
+        probe.close()
+        raise ConfigError(str(err)) from None
     if not isinstance(probe.action_space, gym.spaces.Box):
         probe.close()
         raise ConfigError(f"{config.env} has a {type(probe.action_space).__name__} action space; "

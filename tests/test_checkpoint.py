@@ -79,3 +79,36 @@ def test_resume_needs_a_checkpoint_dir() -> None:
         TrainConfig(algo="pets", env="Pendulum-v1", resume=True)
     with pytest.raises(ValueError, match="checkpoint_freq"):
         TrainConfig(algo="pets", env="Pendulum-v1", checkpoint_dir="x", checkpoint_freq=0)
+
+
+def test_off_policy_checkpoints_wait_for_an_episode_boundary(tmp_path: Path) -> None:
+    """SB3's SAC never updates ``_last_episode_starts``: the envs themselves say when an episode
+    starts, so a checkpoint of a run with episodes of every length still resumes."""
+    import numpy as np
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from mbrl_agents.checkpoint import CheckpointOnRollout, RecordResetRNG, load_checkpoint
+
+    def build() -> tuple[SAC, object]:
+        env = make_vec_env("InvertedPendulum-v5", n_envs=1, seed=0, wrapper_class=RecordResetRNG)
+        eval_env = make_vec_env("InvertedPendulum-v5", n_envs=1, seed=99)
+        return SAC("MlpPolicy", env, learning_starts=1000, seed=0, policy_kwargs={"net_arch": [8]}), eval_env
+
+    model, eval_env = build()
+    folder = tmp_path / "ckpt"
+    saves: list[int] = []
+
+    class Spy(CheckpointOnRollout):
+        def _on_rollout_start(self) -> None:
+            before = self.saved
+            super()._on_rollout_start()
+            if self.saved > before:
+                saves.append(self.model.num_timesteps)
+
+    model.learn(300, callback=Spy(folder, 7, eval_env, []))  # 7: rarely a multiple of an episode
+    assert saves, "no checkpoint was written"
+    fresh, fresh_eval = build()
+    load_checkpoint(folder, fresh, fresh_eval, [])  # raises if the replayed reset disagrees
+    last = np.load(folder / "buffers.npz")["last_obs"]
+    assert np.abs(last).max() <= 0.01 + 1e-12  # InvertedPendulum's reset noise: a reset observation

@@ -21,6 +21,7 @@ from mbrl_agents.algos import (
     get_algo,
     resolve_hyperparams,
 )
+from mbrl_agents.autoconfig import AUTO_ALGOS, auto_hyperparams
 
 #: Envs the ``default`` entry is built on: the first one without an entry of its own.
 DEFAULT_CANDIDATES = ("Pendulum-v1", "mbrl/PendulumSwingUp-v0", "mbrl/LinearQuadratic-v0")
@@ -58,7 +59,7 @@ def build(spec: AlgoSpec, env_id: str, raw: dict[str, Any]) -> Any:
     try:
         n_actions = int(np.prod(env.action_space.shape))
         kwargs, special = resolve_hyperparams(spec, raw, n_actions)
-        assert set(special) <= {"n_timesteps", "n_envs"}, special
+        assert set(special) <= {"n_timesteps", "n_envs", "_auto"}, special
         if "n_timesteps" in special:
             assert float(special["n_timesteps"]) > 0
         if "n_envs" in special:
@@ -86,7 +87,10 @@ def test_shipped_entry_builds_its_agent(algo: str, key: str, env_id: str) -> Non
         pytest.skip("MuJoCo is not installed")
     spec = get_algo(algo)
     raw = default_hyperparams(spec, env_id)
-    assert raw == (_table(spec.hyperparams_file or "")[key] or {})  # the entry we mean is the one used
+    entry = dict(_table(spec.hyperparams_file or "")[key] or {})
+    if key == "default" and algo in AUTO_ALGOS:  # an env without an entry: derived settings on top
+        entry.update(auto_hyperparams(algo, env_id))
+    assert raw == entry  # the entry we mean is the one used
     assert isinstance(build(spec, env_id, raw), spec.cls)
 
 

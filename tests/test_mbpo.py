@@ -195,8 +195,9 @@ def test_learned_reward_on_env_without_known_reward() -> None:
     # the newest stored rewards (branched after the last fit) are the learned model's
     obs = torch.as_tensor(model.model_buffer.observations[n - 20:n, 0], dtype=torch.float64)
     act = torch.as_tensor(model.model_buffer.actions[n - 20:n, 0], dtype=torch.float64)  # box is [-1, 1]
+    nxt = torch.as_tensor(model.model_buffer.next_observations[n - 20:n, 0], dtype=torch.float64)
     with torch.no_grad():
-        predicted = wm.learned_reward(obs, act).numpy()
+        predicted = wm.learned_reward.reward(obs, act, nxt).numpy()
     np.testing.assert_allclose(rewards[n - 20:], predicted, rtol=1e-5, atol=1e-6)
 
 

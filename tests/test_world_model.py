@@ -32,16 +32,17 @@ def test_learns_reward_and_termination_and_round_trips_through_weights_only_load
 
     def build() -> WorldModel:
         return make_world_model(GaussianEnsemble(2, 1, cfg), 2, 1, None, None,
-                                {"hidden": [16], "epochs": 30}, seed=1)
+                                {"hidden": [16], "epochs": 200}, seed=1)
 
     wm = build()
     assert wm.known_reward is None and wm.known_termination is None and not wm.fitted
     assert not wm.has_termination  # nothing terminal seen yet
     metrics = wm.fit(d)
-    assert {"holdout_nll", "holdout_rmse_delta_frac", "reward_holdout_rmse", "reward_epochs",
-            "termination_accuracy"} <= set(metrics)
+    assert {"holdout_nll", "holdout_rmse_delta_frac", "reward_holdout_rmse", "reward_steps",
+            "termination_recall", "termination_precision", "termination_mean_p"} <= set(metrics)
     assert not any(k.startswith("holdout_rmse_delta_frac_") for k in metrics)  # per-dim folded
-    assert metrics["termination_accuracy"] > 0.9 and wm.has_termination and wm.fitted
+    assert metrics["termination_recall"] > 0.8 and wm.has_termination and wm.fitted
+    assert wm.reward_needs_next and wm.final_cost is not None
     _, rew, done = wm.step(d.obs[:50], d.act[:50])
     assert rew.shape == (50,) and done.dtype == torch.bool
 
@@ -51,9 +52,9 @@ def test_learns_reward_and_termination_and_round_trips_through_weights_only_load
     buf.seek(0)
     copy.load_state_dict(torch.load(buf, weights_only=True))
     assert copy.fitted and copy.has_termination
-    assert copy.learned_termination is not None and wm.learned_termination is not None
-    assert bool((copy.learned_termination(d.next_obs) == wm.learned_termination(d.next_obs)).all())
-    torch.testing.assert_close(copy.reward(d.obs, d.act), wm.reward(d.obs, d.act))
+    args = (d.obs, d.act, d.next_obs)
+    for a, b in zip(copy.outcome(*args), wm.outcome(*args), strict=True):
+        torch.testing.assert_close(a, b)
     torch.testing.assert_close(copy.model.predict(d.obs, d.act)[0], wm.model.predict(d.obs, d.act)[0])
 
 
@@ -61,7 +62,7 @@ def test_the_alive_flag_zeroes_the_reward_after_a_termination() -> None:
     wm = WorldModel(LinearModel(), 1, 1, reward=lambda x, u: torch.ones(x.shape[:-1], dtype=x.dtype),
                     termination=lambda x: x[..., 0] > 1.0)
     assert wm.has_termination
-    step = wm.with_termination(lambda x, u: x + u)
+    step = wm.planning_step(lambda x, u: x + u)
     x = wm.planning_state(torch.tensor([[0.0]], dtype=F64))
     assert x.shape == (1, 2) and float(x[0, 1]) == 1.0
     u = torch.tensor([[0.7]], dtype=F64)
@@ -93,3 +94,77 @@ def test_summarize_fit_folds_per_dim_metrics_into_their_mean() -> None:
 def test_unknown_reward_settings_are_refused() -> None:
     with pytest.raises(ValueError, match="unknown reward setting"):
         make_world_model(LinearModel(), 2, 1, None, None, {"widths": [3]}, seed=0)
+
+
+def test_a_transition_reward_is_carried_in_the_plan_and_summed_exactly() -> None:
+    """r(x, u, x') = x'_0: the slot holds each step's reward, cost + final cost sum all of them."""
+    wm = WorldModel(LinearModel(), 1, 1, transition_reward=lambda x, u, n: n[..., 0],
+                    termination=lambda n: n[..., 0] > 2.5)
+    assert wm.reward_needs_next and wm.has_termination and wm.final_cost is not None
+    step = wm.planning_step(lambda x, u: x + u)
+    x = wm.planning_state(torch.tensor([[0.0]], dtype=F64))
+    assert x.tolist() == [[0.0, 1.0, 0.0]]  # state, alive, reward of the step into it
+    u = torch.tensor([[1.0]], dtype=F64)
+    total = 0.0
+    for _ in range(4):
+        total += float(wm.cost(x, u))
+        x = step(x, u)
+    total += float(wm.final_cost(x))
+    # next states 1, 2, 3 (terminal: earns its reward, then nothing), 4 (after the end: 0)
+    assert total == -(1.0 + 2.0 + 3.0)
+
+
+def test_exact_functions_of_the_wrong_shape_or_dtype_are_refused() -> None:
+    with pytest.raises(ValueError, match=r"reward_fn\(obs, action, next_obs\) must return one floating"):
+        WorldModel(LinearModel(), 2, 1, transition_reward=lambda x, u, n: n)  # (..., d), not (...)
+    with pytest.raises(ValueError, match="termination_fn"):
+        WorldModel(LinearModel(), 2, 1, transition_reward=lambda x, u, n: n[..., 0],
+                   termination=lambda n: n[..., 0])  # float, not bool
+    with pytest.raises(ValueError, match=r"reward\(obs, action\)"):
+        WorldModel(LinearModel(), 2, 1, reward=lambda x, u: x.sum())
+
+
+def test_mujoco_tasks_get_their_exact_functions_and_users_can_override_them() -> None:
+    wm = make_world_model(LinearModel(), 9, 1, "InvertedDoublePendulum-v5", {}, None, seed=0)
+    assert wm.transition_reward is not None and wm.known_termination is not None and wm.learned is None
+    cheetah = make_world_model(LinearModel(), 17, 6, "HalfCheetah-v5", {}, None, seed=0)
+    assert cheetah.transition_reward is None and cheetah.learned_reward is not None  # x is not observed
+    assert not cheetah.learn_termination and not cheetah.has_termination  # never terminates: known
+    exact = make_world_model(LinearModel(), 18, 6, "HalfCheetah-v5",
+                             {"exclude_current_positions_from_observation": False}, None, seed=0)
+    assert exact.transition_reward is not None and exact.learned is None
+    mine = make_world_model(LinearModel(), 17, 6, "HalfCheetah-v5", {}, None, seed=0,
+                            reward_fn=lambda x, u, n: n[..., 8])
+    assert mine.learned is None and float(mine.reward(torch.zeros(1, 17), torch.zeros(1, 6),
+                                                      torch.ones(1, 17))) == 1.0
+
+
+def test_no_termination_seen_means_alive_and_it_is_logged_once(caplog: pytest.LogCaptureFixture) -> None:
+    d = data()
+    never = Transitions(d.obs, d.act, d.next_obs, d.reward, torch.zeros_like(d.terminated))
+    wm = make_world_model(LinearModel(), 2, 1, None, None, {"hidden": [8], "epochs": 3}, seed=0)
+    with caplog.at_level("INFO", logger="mbrl_agents.models.world_model"):
+        wm.fit(never)
+        wm.fit(never)
+    assert not wm.has_termination
+    assert sum("plans treat every state as alive" in r.message for r in caplog.records) == 1
+    assert wm.step(d.obs[:4], d.act[:4])[2].tolist() == [False] * 4
+
+
+def test_planned_states_stay_near_the_data() -> None:
+    """A model that extrapolates wildly (x' = 10 x) is clipped into the widened box of its data."""
+    d = data()
+    wm = WorldModel(LinearModel(), 2, 1, reward=lambda x, u: -(x**2).sum(-1))
+    wm.fit(d)
+    assert wm.bounds is not None
+    seen = torch.cat((d.obs, d.next_obs))
+    low, high = seen.min(0).values, seen.max(0).values
+    torch.testing.assert_close(wm.bounds[0], low - (high - low))
+    step = wm.planning_step(lambda x, u: 10.0 * x)
+    x = torch.tensor([[0.9, -0.9]], dtype=F64)
+    for _ in range(5):
+        x = step(x, torch.zeros(1, 1, dtype=F64))
+    torch.testing.assert_close(x[0], torch.stack((wm.bounds[1][0], wm.bounds[0][1])))
+    copy = WorldModel(LinearModel(), 2, 1, reward=lambda x, u: -(x**2).sum(-1))
+    copy.load_state_dict(wm.state_dict())
+    assert copy.bounds is not None and torch.equal(copy.bounds[0], wm.bounds[0])

@@ -29,12 +29,14 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import math
 import pathlib
 import time
 import warnings
 import zipfile
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -50,16 +52,25 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch import Tensor, nn
 
 import envs  # noqa: F401  - registers the mbrl/ env ids, whose exact functions the agents read
+from envs.gym_tasks import never_terminates
 from mbrl_agents.configs import build_config, plain
 from mbrl_agents.control.mpc import MPC
 from mbrl_agents.models.base import ForwardModel
 from mbrl_agents.models.data import DataError, Transitions
-from mbrl_agents.models.reward import LearnedReward, RewardConfig, RewardFn, known_reward
+from mbrl_agents.models.reward import (
+    LearnedOutcome,
+    RewardConfig,
+    RewardFn,
+    TransitionRewardFn,
+    known_reward,
+    known_transition_reward,
+)
 from mbrl_agents.models.termination import TerminationFn, known_termination
 from mbrl_agents.models.world_model import WorldModel
 from mbrl_agents.threads import ThreadScope, resolve_threads, torch_threads
 
 SelfLoad = TypeVar("SelfLoad", bound="SafeLoad")
+LOG = logging.getLogger(__name__)
 M = TypeVar("M")
 
 
@@ -72,8 +83,23 @@ class PlanningError(RuntimeError):
 # --------------------------------------------------------------------------------------------
 
 
-def env_functions(env_id: str | None, env_kwargs: dict[str, Any] | None = None
-                  ) -> tuple[RewardFn | None, TerminationFn | None]:
+@dataclass(frozen=True)
+class EnvFunctions:
+    """What is known exactly of an env's reward and termination (None where nothing is)."""
+
+    reward: RewardFn | None = None
+    """``r(obs, action)``."""
+    transition_reward: TransitionRewardFn | None = None
+    """``r(obs, action, next_obs)`` (Gymnasium's MuJoCo tasks, :mod:`envs.gym_tasks`)."""
+    termination: TerminationFn | None = None
+    """``terminated(next_obs)``."""
+    never_terminates: bool = False
+    """The env is known never to terminate (nothing to learn, no alive flag to carry)."""
+    note: str = ""
+    """Why an exact reward is missing (for the log)."""
+
+
+def env_functions(env_id: str | None, env_kwargs: dict[str, Any] | None = None) -> EnvFunctions:
     """The exact torch reward and termination of a registered env (None where it has none).
 
     Args:
@@ -82,13 +108,17 @@ def env_functions(env_id: str | None, env_kwargs: dict[str, Any] | None = None
     """
     # an id read from a saved file: only registered ids, never "module:Env" (that would import code)
     if env_id is None or ":" in env_id or env_id not in gym.registry:
-        return None, None
+        return EnvFunctions()
     try:
         env = gym.make(env_id, **(env_kwargs or {}))
     except Exception:  # an id we cannot make here: learn both
-        return None, None
+        return EnvFunctions()
     try:
-        return known_reward(env), known_termination(env)
+        transition, termination, note = known_transition_reward(env)
+        if transition is not None or termination is not None or note:
+            never = termination is never_terminates
+            return EnvFunctions(None, transition, None if never else termination, never, note)
+        return EnvFunctions(known_reward(env), None, known_termination(env))
     finally:
         env.close()
 
@@ -115,8 +145,9 @@ def env_identity(env: VecEnv | None) -> tuple[str | None, dict[str, Any]]:
 
 def make_world_model(model: ForwardModel, obs_dim: int, act_dim: int, env_id: str | None,
                      env_kwargs: dict[str, Any] | None, reward: dict[str, Any] | None, seed: int,
-                     device: str | torch.device = "cpu") -> WorldModel:
-    """The world model of an agent: ``model`` with the env's exact reward and termination where known.
+                     device: str | torch.device = "cpu", reward_fn: TransitionRewardFn | None = None,
+                     termination_fn: TerminationFn | None = None) -> WorldModel:
+    """The world model of an agent: ``model`` with the exact reward and termination where known.
 
     Args:
         model: the forward model.
@@ -126,15 +157,23 @@ def make_world_model(model: ForwardModel, obs_dim: int, act_dim: int, env_id: st
         env_kwargs: the env's constructor arguments (its reward may depend on them).
         reward: :class:`~mbrl_agents.models.reward.RewardConfig` overrides for a learned reward.
         seed: seeds the learned models and the world model's generator.
-        device: the generator's device.
+        device: the learned parts' and the generator's device.
+        reward_fn: a user's exact ``r(obs, action, next_obs)``; overrides the env's.
+        termination_fn: a user's exact ``terminated(next_obs)``; overrides the env's.
 
     Raises:
-        ValueError: for an unknown reward setting.
+        ValueError: for an unknown reward setting, or a function of the wrong output shape/dtype.
     """
-    known_r, known_t = env_functions(env_id, env_kwargs)
+    known = env_functions(env_id, env_kwargs)
+    if known.note and reward_fn is None:
+        LOG.info("%s: %s; learning the reward instead", env_id, known.note)
     config = build_config(RewardConfig, {"seed": int(seed), **(reward or {})}, "reward")
-    return WorldModel(model, obs_dim, act_dim, reward=known_r, termination=known_t, reward_config=config,
-                      seed=int(seed), device=device)
+    transition = reward_fn if reward_fn is not None else known.transition_reward
+    return WorldModel(model, obs_dim, act_dim, reward=None if reward_fn is not None else known.reward,
+                      transition_reward=transition,
+                      termination=termination_fn if termination_fn is not None else known.termination,
+                      reward_config=config, seed=int(seed), device=device,
+                      learn_termination=not known.never_terminates)
 
 
 def buffer_transitions(buffer: ReplayBuffer, action_space: spaces.Box,
@@ -198,13 +237,16 @@ class PlannerPolicy(BasePolicy):
         device: torch device of models and planning.
         reward: settings of the learned reward (used only when the env exports none).
         horizon: planning horizon H.
+        reward_fn: an exact ``r(obs, action, next_obs)`` instead of the env's (not saved).
+        termination_fn: an exact ``terminated(next_obs)`` instead of the env's (not saved).
     """
 
     def __init__(self, observation_space: spaces.Space[Any], action_space: spaces.Space[Any],
                  lr_schedule: Any = None, *, env_id: str | None = None,
                  env_kwargs: dict[str, Any] | None = None, seed: int | None = 0,
                  device: str | torch.device = "cpu", reward: dict[str, Any] | None = None,
-                 horizon: int = 30, **_: Any) -> None:
+                 horizon: int = 30, reward_fn: TransitionRewardFn | None = None,
+                 termination_fn: TerminationFn | None = None, **_: Any) -> None:
         super().__init__(observation_space, action_space, squash_output=False)
         if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
             raise ValueError(f"model-based agents need a flat Box observation space, got {observation_space}")
@@ -223,7 +265,8 @@ class PlannerPolicy(BasePolicy):
         self.u_low = torch.as_tensor(action_space.low.reshape(-1), dtype=torch.float64)
         self.u_high = torch.as_tensor(action_space.high.reshape(-1), dtype=torch.float64)
         self.world_model = make_world_model(self._build_model(), self.obs_dim, self.act_dim, env_id,
-                                            env_kwargs, reward, self.seed_value, self.device)
+                                            env_kwargs, reward, self.seed_value, self.device,
+                                            reward_fn=reward_fn, termination_fn=termination_fn)
         self.last_plan: dict[str, float] = {}
 
     # ------------------------------------------------------------------ subclass hooks
@@ -268,8 +311,8 @@ class PlannerPolicy(BasePolicy):
         return self.world_model.known_reward
 
     @property
-    def learned_reward(self) -> LearnedReward | None:
-        """The learned reward (envs without a known one), or None."""
+    def learned_reward(self) -> LearnedOutcome | None:
+        """The learned reward and termination (envs without a known reward), or None."""
         return self.world_model.learned_reward
 
     @property
@@ -296,9 +339,10 @@ class PlannerPolicy(BasePolicy):
         """Whether the model has been fitted (before that, the agent acts uniformly at random)."""
         return self.world_model.fitted
 
-    def reward(self, obs: Tensor, act: Tensor) -> Tensor:
-        """Reward ``(...)`` of ``obs (..., d)``, ``act (..., m)``: the env's, or the learned one."""
-        return self.world_model.reward(obs, act)
+    def reward(self, obs: Tensor, act: Tensor, next_obs: Tensor | None = None) -> Tensor:
+        """Reward ``(...)`` of ``obs (..., d)``, ``act (..., m)`` (and ``next_obs``, for rewards of
+        the transition): the env's, or the learned one."""
+        return self.world_model.reward(obs, act, next_obs)
 
     def cost(self, x: Tensor, u: Tensor) -> Tensor:
         """The planning cost of a step (:meth:`~mbrl_agents.models.world_model.WorldModel.cost`)."""
@@ -518,6 +562,10 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
         buffer_size: replay buffer capacity (transitions per env).
         threads: torch threads inside ``learn`` / ``predict`` (``"auto"``: 1 on the CPU, see
             :func:`~mbrl_agents.threads.resolve_threads`; None: leave torch's setting); restored afterwards.
+        reward_fn: an exact batched ``r(obs (..., d), action (..., m), next_obs (..., d)) -> (...)``
+            to plan with instead of the env's (or a learned) reward. Code is not saved: pass it
+            again to ``load`` (``PETS.load(path, reward_fn=fn)``).
+        termination_fn: an exact ``terminated(next_obs (..., d)) -> bool (...)``, likewise.
         tensorboard_log, verbose, device, seed: as in SB3.
         policy: the policy class (SB3's ``load`` passes it; leave it to the subclass).
     """
@@ -529,7 +577,9 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
                  learning_starts: int = 200, refit_every: int = 50, buffer_size: int = 1_000_000,
                  tensorboard_log: str | None = None, verbose: int = 0, device: torch.device | str = "auto",
                  seed: int | None = None, policy: Any = None, threads: int | str | None = "auto",
+                 reward_fn: TransitionRewardFn | None = None, termination_fn: TerminationFn | None = None,
                  _init_setup_model: bool = True) -> None:
+        self.reward_fn, self.termination_fn = reward_fn, termination_fn
         if refit_every < 1 or learning_starts < 0:
             raise ValueError(f"need refit_every >= 1 and learning_starts >= 0, got {refit_every}, "
                              f"{learning_starts}")
@@ -571,7 +621,8 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
         kwargs = {k: v for k, v in self.policy_kwargs.items() if k != "device"}
         self.policy = self.policy_class(  # type: ignore[assignment]
             self.observation_space, self.action_space, self.lr_schedule, env_id=self.env_id,
-            env_kwargs=self.env_kwargs, seed=self.seed, device=self.device, **kwargs)
+            env_kwargs=self.env_kwargs, seed=self.seed, device=self.device, reward_fn=self.reward_fn,
+            termination_fn=self.termination_fn, **kwargs)
         self.policy = self.policy.to(self.device)
         self.train_freq = (self.refit_every, "step")
         self._convert_train_freq()
@@ -621,7 +672,7 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "train_freq", "lr_schedule", "replay_buffer_class",
                 "ep_info_buffer", "ep_success_buffer", "_last_obs", "_last_original_obs",
-                "_last_episode_starts", "action_noise"]
+                "_last_episode_starts", "action_noise", "reward_fn", "termination_fn"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy"], []

@@ -144,8 +144,9 @@ class ILQRPolicy(MPCPolicy):
 
     def _solve(self, x0: Tensor, U0: Tensor, config: ILQRConfig | None = None,
                X0: Tensor | None = None) -> PlanResult:
-        dynamics = self.world_model.with_termination(self.mean_dynamics(x0))
-        return ilqr(dynamics, self.cost, x0, U0, config or self.config, X0=X0)
+        dynamics = self.world_model.planning_step(self.mean_dynamics(x0))
+        return ilqr(dynamics, self.cost, x0, U0, config or self.config, X0=X0,
+                    final_cost=self.world_model.final_cost)
 
     def initial_sequences(self, batch: int, like: Tensor) -> Tensor:
         """The ``multi_start`` initial action sequences ``(S, batch, H, m)`` of a cold solve.

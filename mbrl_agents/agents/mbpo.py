@@ -16,7 +16,7 @@ which SB3 calls after every ``train_freq`` env steps (once ``learning_starts`` a
 
 Rewards of model transitions come from the env's exact torch reward where it exports one
 (:func:`~mbrl_agents.agents.base.env_functions`), else from a
-:class:`~mbrl_agents.models.reward.LearnedReward` fitted together with the ensemble.
+:class:`~mbrl_agents.models.reward.LearnedOutcome` fitted together with the ensemble.
 
 Notation: ``N`` branched rollouts, ``d`` observation dims, ``m`` action dims, ``k`` rollout length.
 Actions are in env units when they go into the model, in SB3's ``[-1, 1]`` scaling in the buffers.
@@ -55,6 +55,8 @@ from mbrl_agents.agents.base import (
 from mbrl_agents.agents.forward_models import ensemble_config, ensemble_overrides
 from mbrl_agents.configs import plain
 from mbrl_agents.models.ensemble import EnsembleConfig, GaussianEnsemble
+from mbrl_agents.models.reward import TransitionRewardFn
+from mbrl_agents.models.termination import TerminationFn
 from mbrl_agents.models.world_model import WorldModel
 from mbrl_agents.threads import ThreadScope, resolve_threads
 
@@ -266,6 +268,8 @@ class MBPO(SafeLoad, ThreadScope, SAC):
         threads: torch threads inside ``learn`` / ``predict`` (``"auto"``: 1 on the CPU; None:
             leave torch's setting), restored afterwards
             (:func:`~mbrl_agents.threads.resolve_threads`).
+        reward_fn, termination_fn: exact functions to branch with instead of the env's or learned
+            ones (as :class:`~mbrl_agents.agents.base.ModelBasedAlgorithm`; not saved).
         sac_kwargs: further keyword arguments of :class:`~stable_baselines3.SAC`
             (``target_update_interval``, ``use_sde``, ``replay_buffer_kwargs`` ...); ``n_steps``
             must stay 1 and ``optimize_memory_usage`` False (the ensemble fits on the buffer).
@@ -290,7 +294,9 @@ class MBPO(SafeLoad, ThreadScope, SAC):
                  policy_kwargs: dict[str, Any] | None = None, tensorboard_log: str | None = None,
                  verbose: int = 0, device: torch.device | str = "auto", seed: int | None = None,
                  policy: str | type[SACPolicy] = "MlpPolicy", threads: int | str | None = "auto",
+                 reward_fn: TransitionRewardFn | None = None, termination_fn: TerminationFn | None = None,
                  _init_setup_model: bool = True, **sac_kwargs: Any) -> None:
+        self.reward_fn, self.termination_fn = reward_fn, termination_fn
         if int(sac_kwargs.get("n_steps", 1)) != 1:
             raise ValueError("MBPO needs n_steps=1 (model transitions are single steps)")
         if sac_kwargs.get("optimize_memory_usage", False):
@@ -364,7 +370,8 @@ class MBPO(SafeLoad, ThreadScope, SAC):
         ensemble = GaussianEnsemble(obs_dim, act_dim, ensemble_config(self.ensemble, seed, self.device))
         env_kwargs = getattr(self, "env_kwargs", {})  # absent in files saved before it was kept
         self.world_model = make_world_model(ensemble, obs_dim, act_dim, self.env_id, env_kwargs, self.reward,
-                                            seed, ensemble.device)
+                                            seed, ensemble.device, reward_fn=getattr(self, "reward_fn", None),
+                                            termination_fn=getattr(self, "termination_fn", None))
         capacity = self.rollouts_per_step * max(self.rollout_length[2:]) * self.model_retain_steps
         self.model_buffer = ModelReplayBuffer(capacity, self.observation_space, self.action_space,
                                               device=self.device, n_envs=1)
@@ -472,14 +479,13 @@ class MBPO(SafeLoad, ThreadScope, SAC):
                 break
             scaled = self.actor(self._actor_input(obs), deterministic=False).to(torch.float64)
             act = low + 0.5 * (scaled + 1.0) * (high - low)
-            nxt, rew, done = self.world_model.step(obs, act)
+            nxt, rew, done = self.world_model.step(obs, act, (obs_low, obs_high))
             finite = torch.isfinite(nxt).all(-1) & torch.isfinite(rew)
             n_bad = int((~finite).sum())
             if n_bad == obs.shape[0]:
                 raise PlanningError(f"MBPO: all {n_bad} model predictions are non-finite (has the ensemble "
                                     "diverged? check model/holdout_nll in TensorBoard)")
             dropped += n_bad
-            nxt = torch.maximum(torch.minimum(nxt, obs_high), obs_low)
             o, a, nx, r, d = obs[finite], scaled[finite], nxt[finite], rew[finite], done[finite]
             self.model_buffer.extend(o.cpu().numpy(), nx.cpu().numpy(), a.cpu().numpy(), r.cpu().numpy(),
                                      d.cpu().numpy().astype(np.float32))
@@ -517,7 +523,7 @@ class MBPO(SafeLoad, ThreadScope, SAC):
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "model_buffer", "_u_low", "_u_high", "_obs_low",
-                "_obs_high"]
+                "_obs_high", "reward_fn", "termination_fn"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()

@@ -85,8 +85,9 @@ class PETSPolicy(MPCPolicy):
 
     def _solve(self, x0: Tensor, U0: Tensor, **warm: Tensor) -> PlanResult:
         self._rows[0] = 0
-        return self.solver(self.world_model.with_termination(self.step), self.cost, x0, U0, self.config,
-                           generator=self.generator, **warm)
+        wm = self.world_model
+        return self.solver(wm.planning_step(self.step), self.cost, x0, U0, self.config,
+                           generator=self.generator, final_cost=wm.final_cost, **warm)
 
     def _plan_info(self, mpc: MPC) -> dict[str, float]:
         plan = mpc.plan

@@ -27,6 +27,9 @@ Sections:
     agents         decision time of the model-based agents (PETS, iLQR) on a fitted ensemble, ours and
                    at mbrl-lib's PETS sizes, with FLOPs per decision and the fraction of measured peak
                    (mbrl-lib's own times are quoted from the issue, not measured: it is not installed).
+    mujoco         a PETS decision on InvertedDoublePendulum-v5 (automatic settings) with exact vs learned
+                   reward and termination (target <= 1.5x), Pendulum-v1 at the same planner size, and
+                   warm-started refits at 1,000 and 5,000 transitions (target <= 1 s per 1,000).
     threads        (only with ``--only threads``) the same PETS / iLQR training job through
                    ``scripts/train.py`` and through plain Python with no thread variables set
                    (the agents' ``threads="auto"``); target: plain Python within 1.3x.
@@ -60,6 +63,7 @@ from mbrl_agents.bench import (
     ilqr,
     models_ensemble,
     models_gp,
+    mujoco,
     peers,
     pilco,
     sampling,
@@ -78,6 +82,7 @@ SECTIONS: dict[str, Section] = {s.name: s for s in (
     Section("models_gp", models_gp.bench_models_gp, models_gp.REPORT_FIELDS),
     Section("pilco", pilco.bench_pilco, pilco.REPORT_FIELDS),
     Section("agents", agents.bench_agents, agents.REPORT_FIELDS, agents.NOTES),
+    Section("mujoco", mujoco.bench_mujoco, mujoco.REPORT_FIELDS),
     Section("threads", threads.bench_threads, threads.REPORT_FIELDS),
     Section("comparison", comparison.bench_comparison, comparison.REPORT_FIELDS),
 )}

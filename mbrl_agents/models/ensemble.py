@@ -53,6 +53,12 @@ class EnsembleConfig:
     """Fraction of the transitions held out for early stopping, elite selection and metrics."""
     patience: int = 5
     """Epochs without held-out improvement of any member before training stops."""
+    warm_start: bool = False
+    """Refits continue from the last fit's weights (for at most ``warm_steps`` gradient steps)
+    instead of training new networks from their initial weights."""
+    warm_steps: int = 150
+    """Maximum gradient steps (minibatches per member) of a warm-started refit: its cost is then
+    bounded whatever the size of the data (150 steps of 32 are ~5 passes over 1,000 transitions)."""
     max_logvar_init: float = 0.5
     """Initial learned upper soft bound of the log-variance (of normalised delta targets)."""
     min_logvar_init: float = -10.0
@@ -85,8 +91,8 @@ class EnsembleConfig:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
         if self.num_elites is not None and not 1 <= self.num_elites <= self.members:
             raise ValueError(f"num_elites must be in [1, members={self.members}], got {self.num_elites}")
-        if self.batch_size < 1 or self.epochs < 1 or self.patience < 1:
-            raise ValueError("batch_size, epochs and patience must be >= 1")
+        if self.batch_size < 1 or self.epochs < 1 or self.patience < 1 or self.warm_steps < 1:
+            raise ValueError("batch_size, epochs, warm_steps and patience must be >= 1")
         if not self.min_logvar_init < self.max_logvar_init:
             raise ValueError("min_logvar_init must be below max_logvar_init")
         if self.learning_rate <= 0 or self.weight_decay < 0:
@@ -346,7 +352,8 @@ class GaussianEnsemble:
     # ----------------------------------------------------------------------------- training
 
     def fit(self, data: Transitions) -> dict[str, float]:
-        """Refits all members from their initial weights on ``data``.
+        """Refits all members on ``data``: from their initial weights, or (``warm_start``, after a
+        first fit) from the last fit's, for at most ``warm_steps`` gradient steps.
 
         The transform is fitted on all of ``data``; a random ``holdout_fraction`` is held out. Each
         epoch every member takes one pass over its (bootstrapped or shuffled) training indices;
@@ -360,19 +367,24 @@ class GaussianEnsemble:
             ``n_holdout``, and per state dim ``i`` for the moment-matched elite prediction:
             ``holdout_rmse_frac_{i}`` (RMSE over the std of the next state's dim ``i``),
             ``holdout_rmse_delta_frac_{i}`` (RMSE over the std of the delta ``x' - x``) and
-            ``holdout_z_var_{i}`` (variance of ``(x' - mean) / sqrt(var)``; 1 if calibrated).
+            ``holdout_z_var_{i}`` (variance of ``(x' - mean) / sqrt(var)``; 1 if calibrated); dims
+            whose change never exceeded the transform's ``min_std`` in ``data`` (e.g. a contact force
+            that stayed 0) are left out, their fractions having no spread to be a fraction of.
 
         Raises:
             DataError: if the state/action dims differ from the model's, or the data are too few
                 for a held-out split (at least one held-out and two training transitions).
         """
+        warm = self.config.warm_start and self.fitted
         d64, train, held, g = self._split(data)
         Z, Y = self._network_io(train)
         Zh, Yh = self._network_io(held)
-        self.net = self._build()
+        if not warm:
+            self.net = self._build()
         opt = self._optimizer()
         members = self._member_indices(len(train), g)
-        training = self._train(torch.cat((Z, Y), dim=-1), Z.shape[-1], Zh, Yh, members, opt, g)
+        training = self._train(torch.cat((Z, Y), dim=-1), Z.shape[-1], Zh, Yh, members, opt, g,
+                               self.config.warm_steps if warm else None)
         self._select_elites(training.best_mse)
         self.fitted = True
         if self.config.recalibrate:
@@ -430,8 +442,9 @@ class GaussianEnsemble:
         return base.to(self.device)
 
     def _train(self, ZY: Tensor, d: int, Zh: Tensor, Yh: Tensor, members: Tensor, opt: torch.optim.Adam,
-               g: torch.Generator) -> _Training:
-        """Epochs until ``epochs`` or early stopping; leaves each member at its best held-out weights.
+               g: torch.Generator, max_steps: int | None) -> _Training:
+        """Epochs until ``epochs``, ``max_steps`` or early stopping; leaves each member at its best
+        held-out weights.
 
         Args:
             ZY: ``(N_t, d + n)`` training inputs and targets side by side (one gather per batch).
@@ -441,15 +454,21 @@ class GaussianEnsemble:
             members: ``(E, N_t)`` each member's training indices (:meth:`_member_indices`).
             opt: the optimiser of ``self.net``.
             g: the generator of the per-epoch shuffles.
+            max_steps: the most gradient steps (None: no bound); the last epoch may be partial.
         """
         c, net = self.config, self.net
         best = _BestWeights(net, self._holdout_mse(Zh, Yh))
         epochs_run, train_loss = 0, float("nan")
+        left = max_steps
         for _epoch in range(c.epochs):
             perm = torch.argsort(torch.rand(members.shape, generator=g), dim=1).to(self.device)
-            train_loss = self._train_epoch(ZY, d, members.gather(1, perm), opt)
+            idx = members.gather(1, perm)
+            if left is not None:
+                idx = idx[:, :left * c.batch_size]
+                left -= -(-idx.shape[1] // c.batch_size)
+            train_loss = self._train_epoch(ZY, d, idx, opt)
             epochs_run += 1
-            if best.update(net, self._holdout_mse(Zh, Yh), c.patience):
+            if best.update(net, self._holdout_mse(Zh, Yh), c.patience) or left == 0:
                 break
         best.restore(net)
         net.eval()
@@ -538,10 +557,12 @@ class GaussianEnsemble:
         mean, var = self.predict(held.obs, held.act)
         err = self.transform.delta(mean, held.next_obs)  # wrapped in angle dims
         rmse = err.pow(2).mean(0).sqrt()
-        state_std = data.next_obs.std(0).clamp_min(1e-12)
-        delta_std = self.transform.delta(data.obs, data.next_obs).std(0).clamp_min(1e-12)
+        state_std = data.next_obs.std(0)
+        delta_std = self.transform.delta(data.obs, data.next_obs).std(0)
         z_var = (err / var.sqrt()).var(0, correction=0)  # finite for a single held-out row
         for i in range(self.n):
+            if float(delta_std[i]) <= self.transform.min_std:  # a dim that never changed: no spread
+                continue
             out[f"holdout_rmse_frac_{i}"] = float(rmse[i] / state_std[i])
             out[f"holdout_rmse_delta_frac_{i}"] = float(rmse[i] / delta_std[i])
             out[f"holdout_z_var_{i}"] = float(z_var[i])

@@ -1,15 +1,29 @@
-"""Reward models: the env's own reward where it exports one, a learned r^(x, u) otherwise.
+"""Rewards and terminations: the env's exact functions where known, one learned model otherwise.
 
-Notation: ``x (..., n)`` states (observations), ``u (..., m)`` actions, rewards ``(...)``.
+Notation: ``x (..., n)`` observations, ``u (..., m)`` actions, ``x' (..., n)`` next observations,
+rewards ``(...)``, terminations bool ``(...)``.
+
+Two kinds of exact reward exist:
+
+- ``RewardFn`` ``r(x, u)``: the reward of a state and action (the pendulums, the LQ system,
+  ball paddling), from the env's own ``reward_fn()`` or its exported model;
+- ``TransitionRewardFn`` ``r(x, u, x')``: the reward of a transition, as Gymnasium's MuJoCo tasks
+  score a step (:mod:`envs.gym_tasks`, or a user's ``reward_fn=``).
+
+Where neither is known, :class:`LearnedOutcome` learns both the reward of a transition and the
+probability that it ends the episode, as *one* small network on ``(x, u, x' − x)``: a planner
+calls it once per model step (one fused call, batched over population, particles and members).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mbrl_agents.models.base import IOTransform
@@ -18,7 +32,10 @@ from mbrl_agents.models.data import DataError, Transitions
 if TYPE_CHECKING:  # models load no Gymnasium: an env is only passed in
     import gymnasium as gym
 
+#: ``r(x (..., n), u (..., m)) -> (...)``.
 RewardFn = Callable[[Tensor, Tensor], Tensor]
+#: ``r(x (..., n), u (..., m), x' (..., n)) -> (...)``.
+TransitionRewardFn = Callable[[Tensor, Tensor, Tensor], Tensor]
 
 
 def known_reward(env: gym.Env) -> RewardFn | None:
@@ -26,7 +43,7 @@ def known_reward(env: gym.Env) -> RewardFn | None:
 
     The env's own ``reward_fn()`` where it has one (e.g. ``mbrl/BallPaddle-v0``), else its
     exported model (:func:`envs.gym_models.env_model`): the reward of the state recovered from
-    the observation. None for envs without either (then learn it).
+    the observation. None for envs without either (see :func:`known_transition_reward`).
     """
     from envs.gym_models import env_model
 
@@ -45,113 +62,264 @@ def known_reward(env: gym.Env) -> RewardFn | None:
     return reward
 
 
+def known_transition_reward(
+        env: gym.Env) -> tuple[TransitionRewardFn | None, Callable[[Tensor], Tensor] | None, str]:
+    """The exact reward of a transition and termination of a Gymnasium MuJoCo task (:mod:`envs.gym_tasks`).
+
+    Returns:
+        ``(reward, termination, note)``: None where not known; ``note`` says why a reward is missing.
+    """
+    from envs.gym_tasks import task_functions
+
+    fns = task_functions(env)
+    if fns is None:
+        return None, None, ""
+    return fns.reward, fns.termination, fns.note
+
+
 @dataclass(frozen=True)
 class RewardConfig:
-    """Settings of :class:`LearnedReward`."""
+    """Settings of :class:`LearnedOutcome` (the learned reward and termination)."""
 
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer widths of the MLP."""
+    hidden: tuple[int, ...] = (64,)
+    """Hidden layer widths of the MLP. One layer of 64 costs a planner about a fifth of a 3 x 64
+    ensemble member's step; the shaped rewards of the MuJoCo tasks are smooth in (x, u, x')."""
     learning_rate: float = 3e-3
     """Adam step size."""
     epochs: int = 300
     """Full passes over the data at most."""
+    max_steps: int = 2000
+    """Gradient steps of a fit from scratch at most."""
+    warm_start: bool = True
+    """Continue from the last fit's weights (a refit then needs few steps)."""
+    warm_steps: int = 200
+    """Gradient steps of a warm-started refit at most."""
     batch_size: int = 256
     """Minibatch size."""
     holdout_fraction: float = 0.1
-    """Share of the data held out for early stopping."""
+    """Share of the data held out for early stopping and the metrics."""
     patience: int = 30
     """Stop after this many epochs without held-out improvement (best weights are kept)."""
     angle_dims: tuple[int, ...] = ()
-    """Observation dims that are angles (fed as sin/cos)."""
+    """Observation dims that are angles (fed as sin/cos, their changes wrapped)."""
     seed: int = 0
     """Seed of initialisation, split and minibatches."""
 
+    def __post_init__(self) -> None:
+        if any(h < 1 for h in self.hidden) or min(self.epochs, self.max_steps, self.warm_steps,
+                                                   self.batch_size) < 1:
+            raise ValueError("hidden widths, epochs, max_steps, warm_steps and batch_size must be >= 1")
+        if not 0 < self.holdout_fraction < 1:
+            raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "angle_dims", tuple(int(d) for d in self.angle_dims))
 
-class LearnedReward:
-    """A small MLP ``r^(x, u)`` fitted by mean-squared error on normalised inputs and targets.
+
+class LearnedOutcome:
+    """What a transition yields besides the next state: its reward and whether the episode ends.
+
+    One MLP on ``[normalise(features(x, u)), normalise(x' − x)]`` with three outputs: the
+    normalised reward of a transition that goes on, that of one that ends the episode (tasks pay an
+    alive bonus, or a penalty, that jumps at termination; one smooth head would blur it across the
+    boundary), and the logit of termination. Each reward head is fitted by squared error on its own
+    transitions, the logit by binary cross-entropy; the prediction is the expected reward
+    ``(1 − p) r_on + p r_end``. The termination is *not* class-reweighted however rare it is: a
+    planner multiplies its alive flag by ``1 − p``, so it needs calibrated probabilities, not
+    balanced decisions; precision, recall and calibration (the mean ``p`` against the rate) are
+    reported on held-out data. Until the data hold a terminal transition, :attr:`terminates` is
+    False, one head serves and nothing is predicted terminal.
+
+    The network runs in float32 on ``device`` (the planner's dtype); fits are warm-started and
+    bounded by ``max_steps``.
 
     Args:
         state_dim: n.
         action_dim: m.
         config: network and training settings.
+        device: where the network runs.
     """
 
-    def __init__(self, state_dim: int, action_dim: int, config: RewardConfig = RewardConfig()) -> None:
+    def __init__(self, state_dim: int, action_dim: int, config: RewardConfig = RewardConfig(),
+                 device: str | torch.device = "cpu") -> None:
         self.config = config
+        self.n, self.m = int(state_dim), int(action_dim)
+        self.device = torch.device(device)
         self.io = IOTransform(state_dim, action_dim, config.angle_dims)
+        self.net = self._build()
+        self.r_mean, self.r_std = 0.0, 1.0
+        self.r_low, self.r_high = -math.inf, math.inf
+        self.terminates = False
+        self.fits = 0
+        self._cache()
+
+    def _build(self) -> nn.Sequential:
         layers: list[nn.Module] = []
-        width = self.io.input_dim
+        width = self.io.input_dim + self.n
         with torch.random.fork_rng(devices=[]):  # seeded initialisation without touching global RNG
-            torch.manual_seed(config.seed)
-            for h in config.hidden:
+            torch.manual_seed(self.config.seed)
+            for h in self.config.hidden:
                 layers += [nn.Linear(width, h), nn.SiLU()]
                 width = h
-            layers.append(nn.Linear(width, 1))
-        self.net = nn.Sequential(*layers).double()
-        self.r_mean = torch.zeros((), dtype=torch.float64)
-        self.r_std = torch.ones((), dtype=torch.float64)
+            layers.append(nn.Linear(width, 3))
+        return nn.Sequential(*layers).to(self.device)
+
+    def _cache(self) -> None:
+        """float32 normalisation on the device, so a planner's call converts nothing."""
+        io, dev = self.io, self.device
+        self._in = tuple(t.to(dev, torch.float32) for t in (io.in_mean, io.in_std, io.out_mean, io.out_std))
+
+    def inputs(self, x: Tensor, u: Tensor, x_next: Tensor) -> Tensor:
+        """Normalised float32 network inputs ``(..., input_dim + n)``."""
+        dev = self.device
+        x, u, x_next = x.to(dev, torch.float32), u.to(dev, torch.float32), x_next.to(dev, torch.float32)
+        in_mean, in_std, out_mean, out_std = self._in
+        z = (self.io.features(x, u) - in_mean) / in_std
+        y = (self.io.delta(x, x_next) - out_mean) / out_std
+        return torch.cat((z, y.expand(*z.shape[:-1], y.shape[-1])), dim=-1)
+
+    # ------------------------------------------------------------------ fitting
 
     def fit(self, data: Transitions) -> dict[str, float]:
-        """Fits on ``(obs, act) -> reward``; returns train and held-out RMSE (in reward units).
+        """Fits on ``(x, u, x') -> (reward, terminated)``.
+
+        Returns:
+            ``reward_train_rmse`` and ``reward_holdout_rmse`` (reward units), ``reward_steps``
+            (gradient steps run) and, once terminations were seen, ``termination_positives``,
+            held-out ``termination_precision``, ``termination_recall``, ``termination_rate`` and
+            ``termination_mean_p``.
 
         Raises:
             DataError: with fewer than 10 transitions.
         """
         if len(data) < 10:
             raise DataError(f"the reward model needs at least 10 transitions, got {len(data)}")
+        if data.state_dim != self.n or data.action_dim != self.m:
+            raise DataError(f"data have n = {data.state_dim}, m = {data.action_dim}; the reward model was "
+                            f"built for n = {self.n}, m = {self.m}")
         cfg = self.config
         d = data.to(torch.float64)
-        gen = torch.Generator().manual_seed(cfg.seed)
+        gen = torch.Generator().manual_seed(cfg.seed + self.fits)
         train, held = d.split(cfg.holdout_fraction, gen)
         self.io.fit(train)
-        self.r_mean, self.r_std = train.reward.mean(), train.reward.std().clamp_min(1e-8)
-        z_tr, y_tr = self.io.inputs(train.obs, train.act), (train.reward - self.r_mean) / self.r_std
-        z_ho, y_ho = self.io.inputs(held.obs, held.act), (held.reward - self.r_mean) / self.r_std
+        self._cache()
+        self.r_mean, self.r_std = float(train.reward.mean()), max(float(train.reward.std()), 1e-8)
+        self.r_low, self.r_high = float(d.reward.min()), float(d.reward.max())
+        self.terminates = bool(d.terminated.any())
+        warm = cfg.warm_start and self.fits > 0
+        if not warm:
+            self.net = self._build()
+        max_steps = cfg.warm_steps if warm else cfg.max_steps
+        z_tr, y_tr, t_tr = self._io(train)
+        z_ho, y_ho, t_ho = self._io(held)
         opt = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate)
-        best, best_state, stale, epochs = float("inf"), None, 0, 0
-        for epoch in range(1, cfg.epochs + 1):
-            epochs = epoch
-            perm = torch.randperm(len(z_tr), generator=gen)
+        best, stale, steps = float(self._loss(z_ho, y_ho, t_ho)), 0, 0
+        best_state = {k: v.clone() for k, v in self.net.state_dict().items()}
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(len(z_tr), generator=gen).to(self.device)
             for i in range(0, len(perm), cfg.batch_size):
                 idx = perm[i:i + cfg.batch_size]
-                loss = (self.net(z_tr[idx])[:, 0] - y_tr[idx]).pow(2).mean()
-                opt.zero_grad()
+                loss = self._loss(z_tr[idx], y_tr[idx], t_tr[idx], grad=True)
+                opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
-            with torch.no_grad():
-                ho = float((self.net(z_ho)[:, 0] - y_ho).pow(2).mean())
+                steps += 1
+                if steps >= max_steps:
+                    break
+            ho = float(self._loss(z_ho, y_ho, t_ho))
             if ho < best - 1e-9:
                 best, stale = ho, 0
                 best_state = {k: v.clone() for k, v in self.net.state_dict().items()}
             else:
                 stale += 1
-                if stale >= cfg.patience:
-                    break
-        assert best_state is not None
+            if stale >= cfg.patience or steps >= max_steps:
+                break
         self.net.load_state_dict(best_state)
-        with torch.no_grad():
-            tr = float((self.net(z_tr)[:, 0] - y_tr).pow(2).mean())
-        s = float(self.r_std)
-        return {"reward_train_rmse": tr**0.5 * s, "reward_holdout_rmse": best**0.5 * s,
-                "epochs": float(epochs)}
+        self.fits += 1
+        return self._metrics(z_tr, y_tr, z_ho, y_ho, t_ho, steps)
 
-    def __call__(self, x: Tensor, u: Tensor) -> Tensor:
-        """Predicted rewards ``(...)``; differentiable, batched, in the inputs' dtype and device."""
-        z = self.io.inputs(x.to(torch.float64), u.to(torch.float64))
-        lead = z.shape[:-1]
-        out = self.net(z.reshape(-1, z.shape[-1]))[:, 0].reshape(lead)
-        return (out * self.r_std + self.r_mean).to(x.dtype)
+    def _io(self, part: Transitions) -> tuple[Tensor, Tensor, Tensor]:
+        z = self.inputs(part.obs, part.act, part.next_obs)
+        y = ((part.reward - self.r_mean) / self.r_std).to(z)
+        return z, y, part.terminated.to(z)
+
+    def _loss(self, z: Tensor, y: Tensor, t: Tensor, grad: bool = False) -> Tensor:
+        """Squared error of each transition's own reward head, plus BCE of termination (``t`` 0/1)."""
+        with torch.set_grad_enabled(grad):
+            out = self.net(z)
+            if not self.terminates:
+                return (out[:, 0] - y).pow(2).mean()
+            own = torch.where(t > 0.5, out[:, 1], out[:, 0])
+            return (own - y).pow(2).mean() + F.binary_cross_entropy_with_logits(out[:, 2], t)
+
+    def _combine(self, out: Tensor) -> tuple[Tensor, Tensor]:
+        """Normalised expected reward and termination probability of network outputs ``(..., 3)``."""
+        if not self.terminates:
+            return out[..., 0], torch.zeros_like(out[..., 0])
+        p = torch.sigmoid(out[..., 2])
+        return out[..., 0] + p * (out[..., 1] - out[..., 0]), p
+
+    @torch.no_grad()
+    def _metrics(self, z_tr: Tensor, y_tr: Tensor, z_ho: Tensor, y_ho: Tensor, t_ho: Tensor,
+                 steps: int) -> dict[str, float]:
+        r_tr, _ = self._combine(self.net(z_tr))
+        r_ho, p = self._combine(self.net(z_ho))
+        metrics = {"reward_train_rmse": float((r_tr - y_tr).pow(2).mean().sqrt()) * self.r_std,
+                   "reward_holdout_rmse": float((r_ho - y_ho).pow(2).mean().sqrt()) * self.r_std,
+                   "reward_steps": float(steps)}
+        if self.terminates:
+            truth = t_ho > 0.5
+            pred = p > 0.5
+            hits = float((pred & truth).sum())
+            metrics.update({"termination_positives": float(truth.sum()),
+                            "termination_rate": float(truth.float().mean()),
+                            "termination_mean_p": float(p.mean())})
+            if bool(pred.any()):  # (undefined, so left out, without a prediction or a positive)
+                metrics["termination_precision"] = hits / float(pred.sum())
+            if bool(truth.any()):
+                metrics["termination_recall"] = hits / float(truth.sum())
+        return metrics
+
+    # ------------------------------------------------------------------ predicting
+
+    def __call__(self, x: Tensor, u: Tensor, x_next: Tensor) -> tuple[Tensor, Tensor]:
+        """Reward ``(...)`` and termination probability ``(...)`` of transitions, in one network call.
+
+        Differentiable and batched over any leading dims; in ``x``'s dtype. The reward is clipped
+        into the range of the rewards it was fitted on (a planner searches the model's states
+        for the highest reward, and finds an extrapolating network's errors first). The
+        probability is 0 while :attr:`terminates` is False.
+        """
+        z = self.inputs(x, u, x_next)
+        out = self.net(z.reshape(-1, z.shape[-1])).reshape(*z.shape[:-1], 3)
+        r, p = self._combine(out)
+        reward = (r * self.r_std + self.r_mean).clamp(self.r_low, self.r_high)
+        return reward.to(x.dtype), p.to(x.dtype)
+
+    def reward(self, x: Tensor, u: Tensor, x_next: Tensor) -> Tensor:
+        """Predicted rewards ``(...)``."""
+        return self(x, u, x_next)[0]
+
+    def terminal_probability(self, x: Tensor, u: Tensor, x_next: Tensor) -> Tensor:
+        """Predicted probability ``(...)`` that the transition ends the episode."""
+        return self(x, u, x_next)[1]
+
+    # ------------------------------------------------------------------ persistence
 
     def state_dict(self) -> dict[str, Any]:
-        """Weights, normalisation and settings."""
+        """Weights, normalisation, whether terminations were seen (tensors and plain data)."""
         return {"net": self.net.state_dict(), "io": self.io.state_dict(), "r_mean": self.r_mean,
-                "r_std": self.r_std}
+                "r_std": self.r_std, "r_range": [self.r_low, self.r_high], "terminates": self.terminates,
+                "fits": self.fits}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restores :meth:`state_dict`."""
         self.net.load_state_dict(state["net"])
         self.io = IOTransform.from_state_dict(state["io"])
-        self.r_mean, self.r_std = state["r_mean"], state["r_std"]
+        self.r_mean, self.r_std = float(state["r_mean"]), float(state["r_std"])
+        self.r_low, self.r_high = (float(v) for v in state["r_range"])
+        self.terminates, self.fits = bool(state["terminates"]), int(state["fits"])
+        self._cache()
 
 
-__all__ = ["LearnedReward", "RewardConfig", "known_reward"]
+__all__ = ["LearnedOutcome", "RewardConfig", "RewardFn", "TransitionRewardFn", "known_reward",
+           "known_transition_reward"]
