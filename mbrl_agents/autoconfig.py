@@ -19,8 +19,13 @@ whether it is known to terminate); :func:`auto_hyperparams` turns the facts into
 - ensemble: 5 x 3 x 128 for ``d >= 15``, else 5 x 3 x 64, minibatch 32 (the YAMLs' settings) --
   capacity for the larger MuJoCo states at a planning cost this 2-core machine can pay (PETS'
   4 x 200 costs ~10x per row);
-- ``warm_start``: refits continue the last fit, for at most 150 gradient steps -- a refit's cost
-  is bounded whatever the data;
+- ``warm_start``: once the data hold 1,000 transitions, refits continue the last fit, for at
+  most 150 gradient steps, and start from scratch only when the data have doubled since the
+  last fit from scratch -- the cost of a refit is bounded, that of all fits from scratch
+  together proportional to the final data. Below 1,000 transitions every refit is from scratch
+  (cheap there): warm refits from the first fit on lost about half of the swing-up's return at
+  600 steps (-1022 and -1069 with warm refits alone, -972 with the doubling restarts, against
+  -540 with refits from scratch and the tuned -542);
 - ``learning_starts``: half an episode of random steps, in [50, 200] (the swing-up's tuned 100:
   200 let one seed in three see the top too late); ``refit_every`` 50 steps while the episodes
   are short (<= 200 steps), else 250 (a refit per quarter of a long episode).
@@ -102,7 +107,7 @@ def _terminates(env: gym.Env) -> bool | None:
 def _ensemble(facts: EnvFacts) -> dict[str, Any]:
     width = 128 if facts.obs_dim >= 15 else 64
     return {"members": 5, "hidden": [width] * 3, "batch_size": 32, "epochs": 200, "patience": 20,
-            "min_logvar_init": -15.0, "warm_start": True, "warm_steps": 150}
+            "min_logvar_init": -15.0, "warm_start": True, "warm_steps": 150, "warm_after": 1000}
 
 
 def _learning_starts(facts: EnvFacts) -> int:

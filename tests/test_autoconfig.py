@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 
 import gymnasium as gym
 import pytest
@@ -82,7 +83,8 @@ def _data(n: int, seed: int) -> Transitions:
 
 def test_a_warm_started_refit_continues_and_is_bounded() -> None:
     cfg = dict(members=2, hidden=(32, 32), batch_size=32, epochs=60, patience=60, device="cpu")
-    warm = GaussianEnsemble(3, 1, EnsembleConfig(**cfg, warm_start=True, warm_steps=50))
+    warm = GaussianEnsemble(3, 1, EnsembleConfig(**cfg, warm_start=True, warm_steps=50,
+                                                  cold_refit_growth=2.5))
     cold = GaussianEnsemble(3, 1, EnsembleConfig(**cfg))
     first = warm.fit(_data(600, 0))
     cold.fit(_data(600, 0))
@@ -99,3 +101,29 @@ def test_a_warm_started_refit_continues_and_is_bounded() -> None:
     # it continued from the first fit: far better than 3 epochs from scratch
     scratch = GaussianEnsemble(3, 1, EnsembleConfig(**{**cfg, "epochs": 2}))
     assert again["holdout_mse"] < 0.7 * scratch.fit(more)["holdout_mse"]
+
+
+def test_the_stable_split_keeps_old_transitions_on_their_side() -> None:
+    small, large = _data(300, 0), _data(300, 0)
+    grown = Transitions(*(torch.cat((a, b)) for a, b in zip(
+        (small.obs, small.act, small.next_obs, small.reward, small.terminated),
+        (large.obs, large.act, 2 * large.next_obs, large.reward, large.terminated), strict=True)))
+    _, held_small = small.split_stable(0.1, seed=3)
+    _, held_grown = grown.split_stable(0.1, seed=3)
+    n_small = len(held_small)
+    assert 10 < n_small < 60
+    torch.testing.assert_close(held_grown.next_obs[:n_small], held_small.next_obs)  # the same, first
+    assert len(held_grown) > n_small
+
+
+def test_warm_refits_start_over_when_the_data_have_doubled() -> None:
+    cfg = EnsembleConfig(members=2, hidden=(16,), batch_size=32, epochs=8, patience=8, warm_start=True,
+                         warm_steps=3, device="cpu")
+    ens = GaussianEnsemble(3, 1, cfg)
+    epochs = [ens.fit(_data(n, 0))["epochs"] for n in (100, 150, 199, 200, 300)]
+    assert epochs == [8, 1, 1, 8, 1]  # cold at 100, warm below 200, cold at 200 (= 2 x 100), warm
+    late = GaussianEnsemble(3, 1, EnsembleConfig(**{**asdict(cfg), "hidden": (16,), "warm_after": 150}))
+    assert [late.fit(_data(n, 0))["epochs"] for n in (100, 120, 150)] == [8, 8, 1]
+    copy = GaussianEnsemble(3, 1, cfg)
+    copy.load_state_dict(ens.state_dict())
+    assert copy.fit(_data(399, 0))["epochs"] == 1 and copy.fit(_data(400, 0))["epochs"] == 8

@@ -87,12 +87,12 @@ def test_learned_termination_is_calibrated_and_reported_on_held_out_data() -> No
 
 def test_refits_are_warm_started_and_bounded() -> None:
     data, _ = _random_data("mbrl/LinearQuadratic-v0", 600)
-    model = LearnedOutcome(4, 2, RewardConfig(max_steps=40, batch_size=32))
+    model = LearnedOutcome(4, 2, RewardConfig(max_steps=40, batch_size=32, warm_steps=40))
     first = model.fit(data)
     assert first["reward_steps"] <= 40
     second = model.fit(data)
     assert second["reward_holdout_rmse"] < first["reward_holdout_rmse"]  # continued, not restarted
-    cold = LearnedOutcome(4, 2, RewardConfig(max_steps=40, batch_size=32, warm_start=False))
+    cold = LearnedOutcome(4, 2, RewardConfig(max_steps=40, batch_size=32, warm_steps=40, warm_start=False))
     cold.fit(data)
     assert cold.fit(data)["reward_holdout_rmse"] > second["reward_holdout_rmse"]
 

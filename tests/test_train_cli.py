@@ -49,8 +49,8 @@ SMOKE: dict[str, tuple[str, list[str]]] = {
                              "refit_every=50", "horizon=5", "population=16", "iterations=1", "particles=2",
                              TINY_ENSEMBLE]),
     "mbpo-auto": (SWING_UP, ["--total-timesteps", "100", "--hyperparams", "learning_starts=40",
-                             "model_train_freq=50", "rollouts_per_step=10", "gradient_steps=1", "batch_size=32",
-                             "rollout_length=1", TINY_ENSEMBLE]),
+                             "model_train_freq=50", "rollouts_per_step=10", "gradient_steps=1",
+                             "batch_size=32", "rollout_length=1", TINY_ENSEMBLE]),
     # PILCO's cart-pole: one random 40-step episode, then one with the optimised policy
     "pilco": ("mbrl/CartPoleSwingUp-v0", ["--total-timesteps", "80", "--hyperparams", "horizon=5",
                                           "n_basis=5", "max_evaluations=3"]),

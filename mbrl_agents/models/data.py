@@ -97,6 +97,22 @@ class Transitions:
         k = max(1, int(round(fraction * len(self))))
         return self.index(perm[k:]), self.index(perm[:k])
 
+    def split_stable(self, fraction: float, seed: int) -> tuple[Transitions, Transitions]:
+        """A ``(1 - fraction, fraction)`` split that keeps every transition on its side as data grow.
+
+        Transition ``i`` is held out when the ``i``-th draw of a generator seeded ``seed`` is below
+        ``fraction``, so appending transitions never moves an old one: a warm-started model never
+        finds points it trained on in its held-out set (which would make its early stopping keep
+        the old weights). At least one transition is held out.
+        """
+        if not 0 < fraction < 1:
+            raise ValueError(f"fraction must be in (0, 1), got {fraction}")
+        u = torch.rand(len(self), generator=torch.Generator().manual_seed(int(seed)), dtype=torch.float64)
+        held = u < fraction
+        if not bool(held.any()):
+            held[int(u.argmin())] = True
+        return self.index(~held), self.index(held)
+
     def index(self, idx: Tensor) -> Transitions:
         """The transitions at ``idx`` (a long or bool tensor)."""
         return Transitions(self.obs[idx], self.act[idx], self.next_obs[idx], self.reward[idx],

@@ -59,6 +59,15 @@ class EnsembleConfig:
     warm_steps: int = 150
     """Maximum gradient steps (minibatches per member) of a warm-started refit: its cost is then
     bounded whatever the size of the data (150 steps of 32 are ~5 passes over 1,000 transitions)."""
+    warm_after: int = 0
+    """With ``warm_start``: refits start from scratch until the data hold this many transitions
+    (early on, the data's distribution moves fastest and a fit from scratch is cheap)."""
+    cold_refit_growth: float = 2.0
+    """With ``warm_start``: a refit starts from scratch (``epochs``, early-stopped) when the data
+    have grown by this factor since the last fit from scratch. Fits from scratch then happen at
+    geometrically spaced sizes, so their total cost stays proportional to the final data, while
+    a model fitted on the first few hundred transitions is not merely nudged towards ten times
+    as many (warm refits alone lost half the swing-up's return at 600 steps)."""
     max_logvar_init: float = 0.5
     """Initial learned upper soft bound of the log-variance (of normalised delta targets)."""
     min_logvar_init: float = -10.0
@@ -93,6 +102,10 @@ class EnsembleConfig:
             raise ValueError(f"num_elites must be in [1, members={self.members}], got {self.num_elites}")
         if self.batch_size < 1 or self.epochs < 1 or self.patience < 1 or self.warm_steps < 1:
             raise ValueError("batch_size, epochs, warm_steps and patience must be >= 1")
+        if self.warm_after < 0:
+            raise ValueError(f"warm_after must be >= 0, got {self.warm_after}")
+        if not self.cold_refit_growth > 1.0:
+            raise ValueError(f"cold_refit_growth must be > 1, got {self.cold_refit_growth}")
         if not self.min_logvar_init < self.max_logvar_init:
             raise ValueError("min_logvar_init must be below max_logvar_init")
         if self.learning_rate <= 0 or self.weight_decay < 0:
@@ -336,6 +349,7 @@ class GaussianEnsemble:
         #: ``(n,)`` post-hoc scale of the aleatoric variance, fitted on the held-out data (1: none)
         self.var_scale = torch.ones(state_dim, dtype=torch.float64)
         self.particle_members: Tensor | None = None
+        self._cold_n = 0  # transitions of the last fit from scratch (warm_start's schedule)
 
     def _build(self) -> _EnsembleMLP:
         c = self.config
@@ -353,7 +367,8 @@ class GaussianEnsemble:
 
     def fit(self, data: Transitions) -> dict[str, float]:
         """Refits all members on ``data``: from their initial weights, or (``warm_start``, after a
-        first fit) from the last fit's, for at most ``warm_steps`` gradient steps.
+        first fit, until the data have grown by ``cold_refit_growth``) from the last fit's, for at
+        most ``warm_steps`` gradient steps.
 
         The transform is fitted on all of ``data``; a random ``holdout_fraction`` is held out. Each
         epoch every member takes one pass over its (bootstrapped or shuffled) training indices;
@@ -375,8 +390,12 @@ class GaussianEnsemble:
             DataError: if the state/action dims differ from the model's, or the data are too few
                 for a held-out split (at least one held-out and two training transitions).
         """
-        warm = self.config.warm_start and self.fitted
-        d64, train, held, g = self._split(data)
+        c = self.config
+        warm = (c.warm_start and self.fitted and len(data) >= c.warm_after
+                and len(data) < c.cold_refit_growth * self._cold_n)
+        if not warm:
+            self._cold_n = len(data)
+        d64, train, held, g = self._split(data, refit_transform=not warm)
         Z, Y = self._network_io(train)
         Zh, Yh = self._network_io(held)
         if not warm:
@@ -391,12 +410,17 @@ class GaussianEnsemble:
             self._recalibrate(held)
         return self._metrics(held, Zh, Yh, d64, training.train_loss, training.epochs, len(train))
 
-    def _split(self, data: Transitions) -> tuple[Transitions, Transitions, Transitions, torch.Generator]:
+    def _split(self, data: Transitions, refit_transform: bool = True
+               ) -> tuple[Transitions, Transitions, Transitions, torch.Generator]:
         """Checks ``data``, fits the transform on all of it and splits off the held-out part.
+
+        A warm-started refit keeps the transform (``refit_transform=False``): the network's
+        weights are only meaningful in the normalisation they were trained in.
 
         Returns:
             ``data`` in float64, its training and held-out parts, and the generator (seeded
             ``seed + 1``) that drew the split and goes on to draw the bootstrap and the shuffles.
+            With ``warm_start`` the split is :meth:`~mbrl_agents.models.data.Transitions.split_stable`.
 
         Raises:
             DataError: as :meth:`fit`.
@@ -412,9 +436,13 @@ class GaussianEnsemble:
             raise DataError(f"the ensemble needs at least {need} transitions for a held-out split with "
                             f"holdout_fraction={c.holdout_fraction}, got {N}")
         d64 = data.to(torch.float64)
-        self.transform.fit(d64)
+        if refit_transform:
+            self.transform.fit(d64)
         g = torch.Generator().manual_seed(c.seed + 1)
-        train, held = d64.split(c.holdout_fraction, generator=g)
+        if c.warm_start:  # the held-out set must not take in points a warm network trained on
+            train, held = d64.split_stable(c.holdout_fraction, c.seed + 1)
+        else:
+            train, held = d64.split(c.holdout_fraction, generator=g)
         return d64, train, held, g
 
     def _network_io(self, part: Transitions) -> tuple[Tensor, Tensor]:
@@ -840,7 +868,8 @@ class GaussianEnsemble:
         return {"config": asdict(self.config), "n": self.n, "m": self.m,
                 "transform": self.transform.state_dict(),
                 "net": {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()},
-                "elites": self.elites.clone(), "fitted": self.fitted, "var_scale": self.var_scale.clone()}
+                "elites": self.elites.clone(), "fitted": self.fitted, "var_scale": self.var_scale.clone(),
+                "cold_n": self._cold_n}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restores :meth:`state_dict` onto this model's device (its config is replaced)."""
@@ -855,4 +884,5 @@ class GaussianEnsemble:
         self.elites = torch.as_tensor(state["elites"]).long().cpu()
         self.fitted = bool(state["fitted"])
         self.var_scale = torch.as_tensor(state.get("var_scale", torch.ones(self.n)), dtype=torch.float64)
+        self._cold_n = int(state.get("cold_n", 0))
         self.particle_members = None

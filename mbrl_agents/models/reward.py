@@ -94,6 +94,9 @@ class RewardConfig:
     """Continue from the last fit's weights (a refit then needs few steps)."""
     warm_steps: int = 200
     """Gradient steps of a warm-started refit at most."""
+    cold_refit_growth: float = 2.0
+    """With ``warm_start``: fit from scratch (and renormalise) when the data have grown by this
+    factor since the last fit from scratch (as :class:`~mbrl_agents.models.ensemble.EnsembleConfig`)."""
     batch_size: int = 256
     """Minibatch size."""
     holdout_fraction: float = 0.1
@@ -111,6 +114,8 @@ class RewardConfig:
             raise ValueError("hidden widths, epochs, max_steps, warm_steps and batch_size must be >= 1")
         if not 0 < self.holdout_fraction < 1:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
+        if not self.cold_refit_growth > 1.0:
+            raise ValueError(f"cold_refit_growth must be > 1, got {self.cold_refit_growth}")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         object.__setattr__(self, "angle_dims", tuple(int(d) for d in self.angle_dims))
 
@@ -150,6 +155,7 @@ class LearnedOutcome:
         self.r_low, self.r_high = -math.inf, math.inf
         self.terminates = False
         self.fits = 0
+        self.cold_n = 0  # transitions of the last fit from scratch
         self._cache()
 
     def _build(self) -> nn.Sequential:
@@ -199,15 +205,20 @@ class LearnedOutcome:
         cfg = self.config
         d = data.to(torch.float64)
         gen = torch.Generator().manual_seed(cfg.seed + self.fits)
-        train, held = d.split(cfg.holdout_fraction, gen)
-        self.io.fit(train)
-        self._cache()
-        self.r_mean, self.r_std = float(train.reward.mean()), max(float(train.reward.std()), 1e-8)
-        self.r_low, self.r_high = float(d.reward.min()), float(d.reward.max())
-        self.terminates = bool(d.terminated.any())
-        warm = cfg.warm_start and self.fits > 0
+        train, held = d.split_stable(cfg.holdout_fraction, cfg.seed)  # the same side at every refit
+        terminates = bool(d.terminated.any())
+        # warm: continue in the normalisation the weights were trained in (and with the heads they
+        # had: the first terminal transition changes the loss, so it starts over too)
+        warm = (cfg.warm_start and self.fits > 0 and terminates == self.terminates
+                and len(d) < cfg.cold_refit_growth * self.cold_n)
+        self.terminates = terminates
         if not warm:
+            self.cold_n = len(d)
+            self.io.fit(train)
+            self._cache()
+            self.r_mean, self.r_std = float(train.reward.mean()), max(float(train.reward.std()), 1e-8)
             self.net = self._build()
+        self.r_low, self.r_high = float(d.reward.min()), float(d.reward.max())
         max_steps = cfg.warm_steps if warm else cfg.max_steps
         z_tr, y_tr, t_tr = self._io(train)
         z_ho, y_ho, t_ho = self._io(held)
@@ -309,7 +320,7 @@ class LearnedOutcome:
         """Weights, normalisation, whether terminations were seen (tensors and plain data)."""
         return {"net": self.net.state_dict(), "io": self.io.state_dict(), "r_mean": self.r_mean,
                 "r_std": self.r_std, "r_range": [self.r_low, self.r_high], "terminates": self.terminates,
-                "fits": self.fits}
+                "fits": self.fits, "cold_n": self.cold_n}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restores :meth:`state_dict`."""
@@ -318,6 +329,7 @@ class LearnedOutcome:
         self.r_mean, self.r_std = float(state["r_mean"]), float(state["r_std"])
         self.r_low, self.r_high = (float(v) for v in state["r_range"])
         self.terminates, self.fits = bool(state["terminates"]), int(state["fits"])
+        self.cold_n = int(state.get("cold_n", 0))
         self._cache()
 
 
