@@ -35,7 +35,8 @@ MBPO's rollout schedule (1 to 10 model steps between env steps 1,000 and 5,000, 
 terminating env, whose model errors end branches early).
 
 What the rules do not see: how hard the task is to model. The shipped pendulum YAMLs stay, and the
-automatic settings are measured against them (``results/mujoco/README.md``).
+automatic settings are measured against them (``results/auto/README.md``; the MuJoCo runs in
+``results/mujoco/README.md``).
 """
 
 from __future__ import annotations
