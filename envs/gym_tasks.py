@@ -55,6 +55,11 @@ class TaskFunctions:
     note: str = ""
     """Why a part is missing, for the log."""
 
+    @property
+    def terminates(self) -> bool:
+        """Whether the task can terminate at all (False: nothing to learn, no alive flag to carry)."""
+        return self.termination is not None and self.termination is not never_terminates
+
 
 def never_terminates(next_obs: Tensor) -> Tensor:
     """All False ``(...)``: a task without terminations."""

@@ -96,12 +96,12 @@ def env_facts(env: gym.Env | str) -> EnvFacts:
 
 
 def _terminates(env: gym.Env) -> bool | None:
-    from envs.gym_tasks import never_terminates, task_functions
+    from envs.gym_tasks import task_functions
     from mbrl_agents.models.termination import known_termination
 
     fns = task_functions(env)
     if fns is not None and fns.termination is not None:
-        return fns.termination is not never_terminates
+        return fns.terminates
     return True if known_termination(env) is not None else None
 
 

@@ -52,7 +52,6 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch import Tensor, nn
 
 import envs  # noqa: F401  - registers the mbrl/ env ids, whose exact functions the agents read
-from envs.gym_tasks import never_terminates
 from mbrl_agents.configs import build_config, plain
 from mbrl_agents.control.mpc import MPC
 from mbrl_agents.models.base import ForwardModel
@@ -114,10 +113,10 @@ def env_functions(env_id: str | None, env_kwargs: dict[str, Any] | None = None) 
     except Exception:  # an id we cannot make here: learn both
         return EnvFunctions()
     try:
-        transition, termination, note = known_transition_reward(env)
-        if transition is not None or termination is not None or note:
-            never = termination is never_terminates
-            return EnvFunctions(None, transition, None if never else termination, never, note)
+        task = known_transition_reward(env)
+        if task is not None:
+            return EnvFunctions(None, task.reward, task.termination if task.terminates else None,
+                                not task.terminates, task.note)
         return EnvFunctions(known_reward(env), None, known_termination(env))
     finally:
         env.close()

@@ -32,6 +32,8 @@ from mbrl_agents.models.data import DataError, Transitions
 if TYPE_CHECKING:  # models load no Gymnasium: an env is only passed in
     import gymnasium as gym
 
+    from envs.gym_tasks import TaskFunctions
+
 #: ``r(x (..., n), u (..., m)) -> (...)``.
 RewardFn = Callable[[Tensor, Tensor], Tensor]
 #: ``r(x (..., n), u (..., m), x' (..., n)) -> (...)``.
@@ -62,19 +64,12 @@ def known_reward(env: gym.Env) -> RewardFn | None:
     return reward
 
 
-def known_transition_reward(
-        env: gym.Env) -> tuple[TransitionRewardFn | None, Callable[[Tensor], Tensor] | None, str]:
-    """The exact reward of a transition and termination of a Gymnasium MuJoCo task (:mod:`envs.gym_tasks`).
-
-    Returns:
-        ``(reward, termination, note)``: None where not known; ``note`` says why a reward is missing.
-    """
+def known_transition_reward(env: gym.Env) -> TaskFunctions | None:
+    """The exact reward of a transition and termination of a Gymnasium MuJoCo task
+    (:func:`envs.gym_tasks.task_functions`), or None for an env not in that table."""
     from envs.gym_tasks import task_functions
 
-    fns = task_functions(env)
-    if fns is None:
-        return None, None, ""
-    return fns.reward, fns.termination, fns.note
+    return task_functions(env)
 
 
 @dataclass(frozen=True)
