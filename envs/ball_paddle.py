@@ -74,6 +74,8 @@ SHOULDER_HEIGHT = 0.40
 PADDLE_TOP_OFFSET = 0.106
 """Height of the paddle's top face above the lift's zero (m)."""
 BALL_RADIUS = 0.02
+PADDLE_RADIUS = 0.075
+"""Radius of the paddle's top face (m)."""
 GRAVITY = 9.81
 #: Home pose: shoulder, elbow (rad), lift (m); the elbow stays in [0.3, 2.6], away from the
 #: straight-arm singularity.
@@ -360,7 +362,8 @@ class BallPaddleEnv(MujocoEnv):
     plus the bounce counter and contact flags), so that a restored env replays bit for bit.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+    #: ``episode_metrics``: the info counts an evaluation reports per episode (``mbrl_agents.training``).
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50, "episode_metrics": ("bounces",)}
 
     def __init__(
         self,

@@ -235,8 +235,8 @@ def _numpy_rng() -> list[Any]:
 
 def _callback_state(cb: BaseCallback) -> dict[str, Any]:
     out: dict[str, Any] = {"n_calls": int(cb.n_calls)}
-    for name in ("evaluations_timesteps", "evaluations_length", "last_mean_reward", "best_mean_reward",
-                 "episodes"):
+    for name in ("evaluations_timesteps", "evaluations_length", "evaluations_metrics", "last_mean_reward",
+                 "best_mean_reward", "episodes"):
         if hasattr(cb, name):
             out[name] = plain(getattr(cb, name))
     if hasattr(cb, "evaluations_results"):

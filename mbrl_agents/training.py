@@ -232,10 +232,83 @@ def _versions() -> dict[str, str]:
     }
 
 
-def _evaluate(model: Any, env: VecEnv, episodes: int) -> list[float]:
-    rewards, _ = evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True,
-                                 return_episode_rewards=True)
-    return [float(r) for r in rewards]  # type: ignore[union-attr]
+#: ``metadata`` key under which an env names the ``info`` entries that hold a per-episode count at
+#: the episode's last step (``mbrl/BallPaddle-v0``: ``("bounces",)``); evaluations report them.
+EPISODE_METRICS_KEY = "episode_metrics"
+
+
+def episode_metric_keys(env: VecEnv) -> tuple[str, ...]:
+    """The ``info`` keys an env reports per episode (its ``metadata["episode_metrics"]``), else ()."""
+    metadata = env.get_attr("metadata", [0])[0] or {}
+    return tuple(str(k) for k in metadata.get(EPISODE_METRICS_KEY, ()))
+
+
+class _EpisodeInfo:
+    """Collects ``info[key]`` at the last step of each evaluation episode (an ``evaluate_policy`` callback)."""
+
+    def __init__(self, keys: Sequence[str]) -> None:
+        self.keys = tuple(keys)
+        self.values: dict[str, list[float]] = {k: [] for k in self.keys}
+
+    def reset(self) -> None:
+        self.values = {k: [] for k in self.keys}
+
+    def __call__(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        info = locals_["info"]
+        # evaluate_policy counts an episode of a Monitor-wrapped env only when "episode" is in info
+        if locals_["done"] and ("episode" in info or not locals_.get("is_monitor_wrapped", False)):
+            for k in self.keys:
+                if k in info:
+                    self.values[k].append(float(info[k]))
+
+    def record(self) -> dict[str, Any]:
+        """``{"<key>": [per episode], "<key>_mean": mean}`` for each key seen."""
+        out: dict[str, Any] = {}
+        for k, v in self.values.items():
+            if v:
+                out[k] = v
+                out[f"{k}_mean"] = float(np.mean(v))
+        return out
+
+
+class _MetricsEvalCallback(EvalCallback):
+    """SB3's EvalCallback that also keeps episode lengths and the env's per-episode ``info`` counts
+    (``eval/<key>`` in TensorBoard at the evaluation's step)."""
+
+    def __init__(self, eval_env: VecEnv, **kwargs: Any) -> None:
+        super().__init__(eval_env, **kwargs)
+        self._episode_info = _EpisodeInfo(episode_metric_keys(self.eval_env))
+        self.evaluations_metrics: list[dict[str, Any]] = []
+
+    def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        super()._log_success_callback(locals_, globals_)
+        before = {k: len(v) for k, v in self._episode_info.values.items()}
+        self._episode_info(locals_, globals_)
+        for k, v in self._episode_info.values.items():
+            if len(v) > before[k]:  # the dump inside EvalCallback._on_step writes the final mean
+                self.logger.record(f"eval/{k}", float(np.mean(v)))
+
+    def _on_step(self) -> bool:
+        due = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
+        if due:
+            self._episode_info.reset()
+        go_on = super()._on_step()
+        if due:
+            self.evaluations_metrics.append(self._episode_info.record())
+        return go_on
+
+
+def _evaluate(model: Any, env: VecEnv, episodes: int) -> dict[str, Any]:
+    """One evaluation: ``{"return_mean", "return_std", "length_mean", **episode counts}``."""
+    collect = _EpisodeInfo(episode_metric_keys(env))
+    rewards, lengths = evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True,
+                                       return_episode_rewards=True, callback=collect)
+    return {**_eval_record(rewards, lengths), **collect.record()}  # type: ignore[arg-type]
+
+
+def _eval_record(rewards: Sequence[float], lengths: Sequence[int]) -> dict[str, Any]:
+    return {"return_mean": float(np.mean(rewards)), "return_std": float(np.std(rewards)),
+            "length_mean": float(np.mean(lengths)), "lengths": [int(n) for n in lengths]}
 
 
 def train(config: TrainConfig) -> dict[str, Any]:
@@ -243,8 +316,11 @@ def train(config: TrainConfig) -> dict[str, Any]:
 
     Returns:
         ``{"algo", "env", "seed", "total_timesteps", "wall_time_s", "eval": [{"timesteps",
-        "return_mean", "return_std"}, ...], "final_return_mean", "final_return_std"}``; also
-        written to ``config.json_summary`` when set.
+        "return_mean", "return_std", "length_mean", "lengths", ...}, ...], "final_return_mean",
+        "final_return_std"}``; also written to ``config.json_summary`` when set. An env that names
+        per-episode ``info`` counts in ``metadata["episode_metrics"]`` (BallPaddle: ``bounces``)
+        adds ``eval[]["<key>"]`` (per episode), ``eval[]["<key>_mean"]`` and
+        ``"final_<key>_mean"``, and ``eval/<key>`` to TensorBoard.
 
     Raises:
         ConfigError: for an unknown algo or env id or a bad hyper-parameter.
@@ -254,7 +330,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
     model = run.model
     with tempfile.TemporaryDirectory() as scratch:
         save_cfg = _SaveConfigCallback(run.resolved)
-        eval_cb = EvalCallback(
+        eval_cb = _MetricsEvalCallback(
             run.eval_env,
             n_eval_episodes=config.eval_episodes,
             eval_freq=max(config.eval_freq // run.n_envs, 1) if config.eval_freq else 0,
@@ -283,17 +359,22 @@ def train(config: TrainConfig) -> dict[str, Any]:
                 reset_num_timesteps=not resumed,
                 progress_bar=config.progress_bar,
             )
+        # a checkpoint written before per-episode counts were kept has none for its evaluations
+        metrics = eval_cb.evaluations_metrics
+        metrics = [{}] * (len(eval_cb.evaluations_timesteps) - len(metrics)) + metrics
         records = [
-            {"timesteps": int(t), "return_mean": float(np.mean(r)), "return_std": float(np.std(r))}
-            for t, r in zip(eval_cb.evaluations_timesteps, eval_cb.evaluations_results)
+            {"timesteps": int(t), **_eval_record(r, n), **m}
+            for t, r, n, m in zip(eval_cb.evaluations_timesteps, eval_cb.evaluations_results,
+                                  eval_cb.evaluations_length, metrics, strict=True)
         ]
         if not records or records[-1]["timesteps"] != model.num_timesteps:
-            rewards = _evaluate(model, run.eval_env, config.eval_episodes)
             records.append({"timesteps": int(model.num_timesteps),
-                            "return_mean": float(np.mean(rewards)),
-                            "return_std": float(np.std(rewards))})
+                            **_evaluate(model, run.eval_env, config.eval_episodes)})
             if run.total_timesteps > 0:
                 model.logger.record("eval/mean_reward", records[-1]["return_mean"])
+                for key in eval_cb._episode_info.keys:
+                    if f"{key}_mean" in records[-1]:
+                        model.logger.record(f"eval/{key}", records[-1][f"{key}_mean"])
                 model.logger.dump(model.num_timesteps)
             _print_eval(config.verbose, records[-1])
     run_dir = save_cfg.run_dir if config.tensorboard_log else None  # else SB3 logs to a temp dir
@@ -311,6 +392,8 @@ def train(config: TrainConfig) -> dict[str, Any]:
         "eval": records,
         "final_return_mean": records[-1]["return_mean"],
         "final_return_std": records[-1]["return_std"],
+        **{f"final_{key}_mean": records[-1][f"{key}_mean"]
+           for key in eval_cb._episode_info.keys if f"{key}_mean" in records[-1]},
     }
     extras = getattr(model, "summary_extras", None)
     if callable(extras):  # an agent's own per-run records (PILCO: predicted vs realised cost per episode)

@@ -8,7 +8,10 @@ import subprocess
 import sys
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import yaml
 
@@ -93,7 +96,8 @@ def test_smoke_run_writes_summary_and_tensorboard(algo: str, tmp_path: Path) -> 
     steps = [e["timesteps"] for e in summary["eval"]]
     assert steps == sorted(steps) and steps[-1] >= budget
     for record in summary["eval"]:
-        assert set(record) == {"timesteps", "return_mean", "return_std"}
+        assert set(record) == {"timesteps", "return_mean", "return_std", "length_mean", "lengths"}
+        assert len(record["lengths"]) == 1 and record["length_mean"] == record["lengths"][0]
         assert -10_000 < record["return_mean"] <= 0  # both envs: 100-200 steps of a reward <= 0
     assert summary["final_return_mean"] == summary["eval"][-1]["return_mean"]
     saved = [p.name for p in tmp_path.glob("model.*")]
@@ -189,3 +193,66 @@ def test_shipped_hyperparams_are_rl_zoo_values() -> None:
     ppo = default_hyperparams(get_algo("ppo"), "Pendulum-v1")
     assert ppo["n_envs"] == 4 and ppo["use_sde"] is True and ppo["gamma"] == 0.9
     assert default_hyperparams(get_algo("sac"), "MountainCarContinuous-v0") == {"policy": "MlpPolicy"}
+
+
+class _CountingEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Episodes of 3, 5, 3, 5, ... steps whose info counts ``hits`` = steps so far (a per-episode count)."""
+
+    metadata = {"episode_metrics": ("hits",)}
+
+    def __init__(self) -> None:
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.episode, self.t = -1, 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self.episode, self.t = self.episode + 1, 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        self.t += 1
+        return np.zeros(1, np.float32), 1.0, self.t == (3 if self.episode % 2 == 0 else 5), False, {"hits": self.t}
+
+
+def test_episode_metrics_are_read_at_each_episode_end() -> None:
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from mbrl_agents.training import _EpisodeInfo, episode_metric_keys
+
+    class Zero:
+        def predict(self, obs: np.ndarray, **_: Any) -> tuple[np.ndarray, None]:
+            return np.zeros((len(obs), 1), np.float32), None
+
+    for wrap in (Monitor, lambda e: e):
+        venv = DummyVecEnv([lambda w=wrap: w(_CountingEnv())])  # type: ignore[misc]
+        assert episode_metric_keys(venv) == ("hits",)
+        collect = _EpisodeInfo(episode_metric_keys(venv))
+        _, lengths = evaluate_policy(Zero(), venv, n_eval_episodes=4, return_episode_rewards=True, warn=False,
+                                     callback=collect)
+        assert list(lengths) == [3, 5, 3, 5]  # type: ignore[arg-type]
+        assert collect.record() == {"hits": [3.0, 5.0, 3.0, 5.0], "hits_mean": 4.0}
+    assert _EpisodeInfo(()).record() == {}
+
+
+def test_ball_paddle_bounces_in_summary_and_tensorboard(tmp_path: Path) -> None:
+    pytest.importorskip("mujoco")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    summary = train(TrainConfig(algo="sac", env="mbrl/BallPaddle-v0", total_timesteps=120, eval_freq=60,
+                                eval_episodes=2, tensorboard_log=str(tmp_path), verbose=0,
+                                hyperparams={"learning_starts": 50, "batch_size": 16}))
+    assert [e["timesteps"] for e in summary["eval"]] == [60, 120]
+    for record in summary["eval"]:
+        assert len(record["bounces"]) == 2 and record["bounces_mean"] == np.mean(record["bounces"])
+        assert all(b == int(b) >= 0 for b in record["bounces"])
+    assert summary["final_bounces_mean"] == summary["eval"][-1]["bounces_mean"]
+    (run,) = list(tmp_path.iterdir())
+    acc = EventAccumulator(str(run))
+    acc.Reload()
+    events = acc.Scalars("eval/bounces")
+    assert [e.step for e in events] == [60, 120]
+    assert [e.value for e in events] == pytest.approx([e["bounces_mean"] for e in summary["eval"]])
