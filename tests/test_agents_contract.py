@@ -89,6 +89,15 @@ def test_learn_continues_without_resetting(name: str) -> None:
     assert agent.replay_buffer.size() == 60
 
 
+@pytest.mark.parametrize("name", list(AGENTS))
+def test_learn_stops_at_its_budget_inside_a_refit_interval(name: str) -> None:
+    agent = make(name)  # refits every 20 steps: SB3 alone would collect 60 steps for learn(45)
+    agent.learn(45)
+    assert agent.num_timesteps == 45 and agent.replay_buffer.size() == 45
+    agent.learn(5, reset_num_timesteps=False)
+    assert agent.num_timesteps == 50
+
+
 def test_predict_single_and_batched(trained_any: tuple[str, Any]) -> None:
     _, agent = trained_any
     space = agent.action_space

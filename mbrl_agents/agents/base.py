@@ -47,7 +47,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv
+from stable_baselines3.common.type_aliases import GymEnv, RolloutReturn, TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.vec_env import VecEnv
 from torch import Tensor, nn
 
@@ -639,6 +639,17 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
                 self.logger.record_mean(f"plan/{key}", value)
         scaled = self.policy.scale_action(unscaled)
         return self.policy.unscale_action(scaled), scaled
+
+    def collect_rollouts(self, env: VecEnv, callback: Any, train_freq: TrainFreq, replay_buffer: ReplayBuffer,
+                         action_noise: Any = None, learning_starts: int = 0,
+                         log_interval: int | None = None) -> RolloutReturn:
+        """SB3's collection of ``train_freq`` steps, cut to the steps ``learn`` has left: SB3 would
+        collect a whole refit interval, so that ``learn(n)`` overshot ``n`` by up to ``refit_every``."""
+        left = math.ceil((self._total_timesteps - self.num_timesteps) / env.num_envs)
+        if train_freq.unit == TrainFrequencyUnit.STEP and 0 < left < train_freq.frequency:
+            train_freq = TrainFreq(left, train_freq.unit)
+        return super().collect_rollouts(env, callback, train_freq, replay_buffer, action_noise,
+                                        learning_starts, log_interval)
 
     def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any,
                           reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
