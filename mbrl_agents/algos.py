@@ -121,7 +121,9 @@ def default_hyperparams(spec: AlgoSpec, env_id: str,
                         env_kwargs: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The shipped hyper-parameters of an algorithm for an env.
 
-    The env's own YAML entry where there is one; else, for the algorithms of
+    The env's own YAML entry where there is one (an entry ``ID@key=value,...`` for the env made
+    with those arguments, the most specific match first; see :func:`parse_env_spec`); else, for the
+    algorithms of
     :data:`~mbrl_agents.autoconfig.AUTO_ALGOS`, the ``default`` entry overridden by the settings
     derived from the env (:func:`~mbrl_agents.autoconfig.auto_hyperparams`, their facts under
     ``_auto``); else the ``default`` entry. An ``<algo>-auto`` spec gets the derived settings on
@@ -141,8 +143,9 @@ def default_hyperparams(spec: AlgoSpec, env_id: str,
         return {}
     text = resources.files("mbrl_agents.hyperparams").joinpath(spec.hyperparams_file).read_text()
     table = yaml.safe_load(text) or {}
-    if env_id in table:
-        return dict(table[env_id] or {})
+    entry = _table_entry(table, env_id, env_kwargs)
+    if entry is not None:
+        return dict(entry or {})
     entry = dict(table.get("default", {}) or {})
     if spec.name in AUTO_ALGOS:
         entry.update(_auto_entry(spec.name, env_id, env_kwargs))
@@ -235,6 +238,51 @@ def resolve_hyperparams(
     elif "noise_std" in special:
         raise HyperparameterError("noise_std needs noise_type (normal or ornstein-uhlenbeck)")
     return kwargs, special
+
+
+#: Separates an env id from its constructor arguments in an env spec: ``ID@key=value,key=value``.
+ENV_SPEC_SEP = "@"
+
+
+def parse_env_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """Splits ``"mbrl/BallPaddle-v0@action_mode=joint_acc,reward_type=sparse"`` into the id and
+    its constructor arguments (values read as YAML); a plain id has none.
+
+    Raises:
+        HyperparameterError: for a malformed ``key=value`` item.
+    """
+    env_id, sep, rest = spec.partition(ENV_SPEC_SEP)
+    if not sep:
+        return spec, {}
+    return env_id, parse_overrides([p for p in rest.split(",") if p])
+
+
+def env_label(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> str:
+    """The env spec of an id and its arguments (keys sorted): what summaries and tables call the env."""
+    if not env_kwargs:
+        return env_id
+    items = ",".join(f"{k}={_yaml_scalar(v)}" for k, v in sorted(env_kwargs.items()))
+    return f"{env_id}{ENV_SPEC_SEP}{items}"
+
+
+def _yaml_scalar(value: Any) -> str:
+    text = yaml.safe_dump(value, default_flow_style=True, width=10**6).strip()
+    return text.removesuffix("...").strip()
+
+
+def _table_entry(table: Mapping[str, Any], env_id: str, env_kwargs: Mapping[str, Any] | None) -> Any:
+    """The YAML entry of an env: the variant entry ``ID@k=v,...`` whose arguments all match
+    ``env_kwargs`` and are the most, else the plain ``ID`` entry, else None."""
+    best, best_n = table.get(env_id), -1 if env_id in table else -2
+    for key, entry in table.items():
+        kid, sep, _ = str(key).partition(ENV_SPEC_SEP)
+        if not sep or kid != env_id:
+            continue
+        _, wanted = parse_env_spec(str(key))
+        if all(k in (env_kwargs or {}) and (env_kwargs or {})[k] == v for k, v in wanted.items()) \
+                and len(wanted) > best_n:
+            best, best_n = entry, len(wanted)
+    return best
 
 
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:

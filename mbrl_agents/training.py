@@ -38,7 +38,9 @@ from mbrl_agents.algos import (
     AlgoSpec,
     HyperparameterError,
     default_hyperparams,
+    env_label,
     get_algo,
+    parse_env_spec,
     parse_overrides,
     resolve_hyperparams,
 )
@@ -58,7 +60,8 @@ class TrainConfig:
     algo: str
     """Registered algorithm name (``sac``, ``td3``, ``ppo``, ...)."""
     env: str
-    """Gymnasium env id, ours (``mbrl/...``) or any registered one."""
+    """Gymnasium env id, ours (``mbrl/...``) or any registered one; an env spec
+    ``ID@key=value,...`` is split into the id and ``env_kwargs`` (those given here win)."""
     total_timesteps: int | None = None
     """Env steps to train; None takes the YAML's ``n_timesteps`` (else 10,000); 0 only evaluates."""
     seed: int = 0
@@ -93,6 +96,10 @@ class TrainConfig:
     """Continue from the checkpoint in ``checkpoint_dir`` when there is one (else start afresh)."""
 
     def __post_init__(self) -> None:
+        env_id, spec_kwargs = parse_env_spec(self.env)
+        if spec_kwargs:
+            object.__setattr__(self, "env", env_id)
+            object.__setattr__(self, "env_kwargs", {**spec_kwargs, **dict(self.env_kwargs)})
         if self.total_timesteps is not None and self.total_timesteps < 0:
             raise ValueError(f"total_timesteps must be >= 0, got {self.total_timesteps}")
         if self.n_envs is not None and self.n_envs < 1:
@@ -121,7 +128,7 @@ def check_env_id(env_id: str) -> None:
 
 
 def _run_name(config: TrainConfig) -> str:
-    return f"{config.algo}_{config.env.replace('/', '-')}_s{config.seed}"
+    return f"{config.algo}_{env_label(config.env, config.env_kwargs).replace('/', '-')}_s{config.seed}"
 
 
 class _SaveConfigCallback(BaseCallback):
@@ -244,7 +251,8 @@ def episode_metric_keys(env: VecEnv) -> tuple[str, ...]:
 
 
 class _EpisodeInfo:
-    """Collects ``info[key]`` at the last step of each evaluation episode (an ``evaluate_policy`` callback)."""
+    """Collects ``info[key]`` at the last step of each evaluation episode (an ``evaluate_policy``
+    callback)."""
 
     def __init__(self, keys: Sequence[str]) -> None:
         self.keys = tuple(keys)
@@ -385,7 +393,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
     run.eval_env.close()
     summary = {
         "algo": config.algo,
-        "env": config.env,
+        "env": env_label(config.env, config.env_kwargs),  # the id, with its arguments if any
         "seed": config.seed,
         "total_timesteps": int(run.total_timesteps),
         "wall_time_s": round(time.perf_counter() - start, 3),

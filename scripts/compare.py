@@ -166,7 +166,9 @@ def main() -> int:
     r = sub.add_parser("run", help="train algos x envs x seeds, then report")
     r.add_argument("--config", default=None, help="a sweep YAML (SweepConfig's fields) instead of the flags")
     r.add_argument("--algos", nargs="+", default=None)
-    r.add_argument("--envs", nargs="+", default=None)
+    r.add_argument("--envs", nargs="+", default=None,
+                   help="env ids, or ID@key=value,... with constructor arguments (e.g. "
+                   "mbrl/BallPaddle-v0@action_mode=joint_acc)")
     r.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     r.add_argument("--total-timesteps", type=int, default=None,
                    help="budget of every pair (default: the tuned n_timesteps of each algo's YAML)")

@@ -47,6 +47,18 @@ def test_yaml_and_bad_settings_are_refused_naming_the_entry(tmp_path: Path) -> N
         validate(SweepConfig(algos=("sac",), envs=("Pendulum-v9",), total_timesteps=5))
     with pytest.raises(SweepError, match="random does not learn"):
         validate(SweepConfig(algos=("random",), envs=("Pendulum-v1",), total_timesteps=5))
+    with pytest.raises(SweepError, match="bad env spec 'Pendulum-v1@g'"):
+        validate(SweepConfig(algos=("sac",), envs=("Pendulum-v1@g",), total_timesteps=5))
+    with pytest.raises(SweepError, match="unknown env 'Pendulum-v9@g=9.0'"):
+        validate(SweepConfig(algos=("sac",), envs=("Pendulum-v9@g=9.0",), total_timesteps=5))
+
+
+def test_env_specs_are_runs_of_their_own() -> None:
+    spec = "Pendulum-v1@g=9.0"
+    runs = validate(SweepConfig(algos=("sac",), envs=("Pendulum-v1", spec), seeds=(0,), total_timesteps=5))
+    assert [r.name for r in runs] == ["sac_Pendulum-v1_s0", "sac_Pendulum-v1@g=9.0_s0"]
+    command = runs[1].command(Path("out"))
+    assert command[command.index("--env") + 1] == spec  # train.py splits it into the id and its arguments
 
 
 def test_a_folder_that_holds_a_run_with_other_settings_is_refused(tmp_path: Path) -> None:

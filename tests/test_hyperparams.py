@@ -54,8 +54,12 @@ def _entries() -> list[Any]:
 
 
 def build(spec: AlgoSpec, env_id: str, raw: dict[str, Any]) -> Any:
-    """The agent ``spec`` with hyper-parameters ``raw`` on ``env_id``, built like the trainer does."""
-    env = gym.make(env_id)
+    """The agent ``spec`` with hyper-parameters ``raw`` on ``env_id`` (an env spec ``ID@k=v``
+    too), built like the trainer does."""
+    from mbrl_agents.algos import parse_env_spec
+
+    base, env_kwargs = parse_env_spec(env_id)
+    env = gym.make(base, **env_kwargs)
     try:
         n_actions = int(np.prod(env.action_space.shape))
         kwargs, special = resolve_hyperparams(spec, raw, n_actions)
@@ -85,8 +89,10 @@ def test_every_shipped_file_belongs_to_a_registered_algo() -> None:
 def test_shipped_entry_builds_its_agent(algo: str, key: str, env_id: str) -> None:
     if "BallPaddle" in env_id and not HAS_MUJOCO:
         pytest.skip("MuJoCo is not installed")
+    from mbrl_agents.algos import parse_env_spec
+
     spec = get_algo(algo)
-    raw = default_hyperparams(spec, env_id)
+    raw = default_hyperparams(spec, *parse_env_spec(env_id))
     entry = dict(_table(spec.hyperparams_file or "")[key] or {})
     if key == "default" and algo in AUTO_ALGOS:  # an env without an entry: derived settings on top
         entry.update(auto_hyperparams(algo, env_id))
@@ -112,3 +118,32 @@ def test_a_wrong_type_fails_to_build(algo: str, key: str, value: Any) -> None:
     raw = {**default_hyperparams(spec, "mbrl/PendulumSwingUp-v0"), key: value}
     with pytest.raises((TypeError, ValueError, AssertionError)):  # SB3 checks some types with assert
         build(spec, "mbrl/PendulumSwingUp-v0", raw)
+
+
+def test_env_specs_split_and_label_round_trip() -> None:
+    from mbrl_agents.algos import env_label, parse_env_spec
+
+    assert parse_env_spec("Pendulum-v1") == ("Pendulum-v1", {})
+    env_id, kwargs = parse_env_spec("mbrl/BallPaddle-v0@reward_type=sparse,action_mode=joint_acc,"
+                                    "acc_damping=0.5")
+    assert env_id == "mbrl/BallPaddle-v0"
+    assert kwargs == {"reward_type": "sparse", "action_mode": "joint_acc", "acc_damping": 0.5}
+    label = env_label(env_id, kwargs)
+    assert label == "mbrl/BallPaddle-v0@acc_damping=0.5,action_mode=joint_acc,reward_type=sparse"
+    assert parse_env_spec(label) == (env_id, kwargs)
+    assert env_label("Pendulum-v1", {}) == "Pendulum-v1"
+    with pytest.raises(ValueError, match="expected key=value"):
+        parse_env_spec("mbrl/BallPaddle-v0@joint_acc")
+
+
+def test_variant_entries_match_the_env_kwargs() -> None:
+    from mbrl_agents.algos import _table_entry
+
+    table = {"E-v0": {"a": 0}, "E-v0@mode=x": {"a": 1}, "E-v0@mode=x,kind=s": {"a": 2},
+             "F-v0@mode=x": {"a": 3}}
+    assert _table_entry(table, "E-v0", {}) == {"a": 0}
+    assert _table_entry(table, "E-v0", {"mode": "y"}) == {"a": 0}
+    assert _table_entry(table, "E-v0", {"mode": "x"}) == {"a": 1}
+    assert _table_entry(table, "E-v0", {"mode": "x", "kind": "s", "other": 1}) == {"a": 2}
+    assert _table_entry(table, "F-v0", {}) is None
+    assert _table_entry(table, "F-v0", {"mode": "x"}) == {"a": 3}

@@ -213,7 +213,8 @@ class _CountingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self.t += 1
-        return np.zeros(1, np.float32), 1.0, self.t == (3 if self.episode % 2 == 0 else 5), False, {"hits": self.t}
+        done = self.t == (3 if self.episode % 2 == 0 else 5)
+        return np.zeros(1, np.float32), 1.0, done, False, {"hits": self.t}
 
 
 def test_episode_metrics_are_read_at_each_episode_end() -> None:
@@ -256,3 +257,23 @@ def test_ball_paddle_bounces_in_summary_and_tensorboard(tmp_path: Path) -> None:
     events = acc.Scalars("eval/bounces")
     assert [e.step for e in events] == [60, 120]
     assert [e.value for e in events] == pytest.approx([e["bounces_mean"] for e in summary["eval"]])
+
+
+def test_env_specs_carry_constructor_arguments(tmp_path: Path) -> None:
+    pytest.importorskip("mujoco")
+    from mbrl_agents.training import prepare
+
+    spec = "mbrl/BallPaddle-v0@action_mode=joint_acc"
+    config = TrainConfig(algo="random", env=spec, total_timesteps=0, eval_episodes=1, verbose=0,
+                         tensorboard_log=None, json_summary=str(tmp_path / "s.json"))
+    assert (config.env, dict(config.env_kwargs)) == ("mbrl/BallPaddle-v0", {"action_mode": "joint_acc"})
+    run = prepare(config)
+    assert run.eval_env.get_attr("action_mode") == ["joint_acc"]
+    run.eval_env.close()
+    summary = train(config)
+    assert summary["env"] == spec and json.loads((tmp_path / "s.json").read_text())["env"] == spec
+    # arguments given beside the spec win
+    assert TrainConfig(algo="random", env=spec, env_kwargs={"action_mode": "torque"}).env_kwargs == {
+        "action_mode": "torque"}
+    with pytest.raises(ValueError, match="expected key=value"):
+        TrainConfig(algo="random", env="mbrl/BallPaddle-v0@joint_acc")

@@ -109,7 +109,8 @@ class SweepConfig:
     algos: tuple[str, ...]
     """Registered algorithm names (``mbrl_agents.algos.ALGOS``)."""
     envs: tuple[str, ...]
-    """Gymnasium env ids."""
+    """Gymnasium env ids, or env specs ``ID@key=value,...`` with constructor arguments
+    (``mbrl/BallPaddle-v0@action_mode=joint_acc``): each spec is an env of its own in the tables."""
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     """Seeds; each (algo, env) pair runs once per seed."""
     total_timesteps: int | None = None
@@ -193,21 +194,26 @@ def validate(config: SweepConfig) -> list[RunSpec]:
     import gymnasium as gym
 
     import envs  # noqa: F401  - registers the mbrl/ ids
-    from mbrl_agents.algos import ALGOS, default_hyperparams
+    from mbrl_agents.algos import ALGOS, HyperparameterError, default_hyperparams, parse_env_spec
 
     def tuned(algo: str, env: str) -> int | None:
         spec = ALGOS[algo]
         if not spec.learns:
             return 0
-        steps = default_hyperparams(spec, env).get("n_timesteps")
+        steps = default_hyperparams(spec, *parse_env_spec(env)).get("n_timesteps")
         return None if steps is None else int(steps)
 
     for algo in config.algos:
         if algo not in ALGOS:
             raise SweepError(f"unknown algo {algo!r} in the sweep; registered: {', '.join(sorted(ALGOS))}")
     for env in config.envs:
-        if env not in gym.registry:
-            raise SweepError(f"unknown env {env!r} in the sweep (not a registered Gymnasium id)")
+        try:
+            env_id, _ = parse_env_spec(env)
+        except HyperparameterError as err:
+            raise SweepError(f"bad env spec {env!r} in the sweep: {err}") from None
+        if env_id not in gym.registry:
+            raise SweepError(f"unknown env {env!r} in the sweep (not a registered Gymnasium id; "
+                             "arguments go after it as ID@key=value,key=value)")
     runs = config.runs(tuned)
     for run in runs:
         if run.total_timesteps > 0 and not ALGOS[run.algo].learns:
