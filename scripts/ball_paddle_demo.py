@@ -8,7 +8,8 @@ Usage:
 
 Writes:
     results/ball_paddle/scripted.gif   the scripted controller (``opspace_acc``), 4 s at 25 fps
-    results/ball_paddle/summary.json   rebound ratio, tracking errors, scripted / random / zero-action
+    results/ball_paddle/scripted_summary.json
+                                       rebound ratio, tracking errors, scripted / random / zero-action
                                        episodes (survival, bounces, dense and sparse returns, apex),
                                        steps per second
     results/bench/ball_paddle.json     steps per second in each action mode: a single env and
@@ -299,7 +300,7 @@ def main(argv: list[str] | None = None) -> None:
     args.bench_out.write_text(json.dumps(bench_json, indent=2) + "\n")
     steps_per_s = {r["kwargs"]["action_mode"] + ("_scripted" if "policy" in r else ""):
                    {k: v for k, v in r.items() if "steps_per" in k} for r in rows}
-    summary_path = args.out / "summary.json"
+    summary_path = args.out / "scripted_summary.json"
     if args.bench_only:
         if summary_path.exists():  # refresh the timings of an earlier full run
             summary = json.loads(summary_path.read_text())
@@ -331,7 +332,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"wrote {summary['gif']['path']} ({summary['gif']['bytes'] / 1e6:.2f} MB)")
     summary["seconds"] = time.perf_counter() - t0
     summary_path.write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"wrote {args.out / 'summary.json'} and {args.bench_out} in {summary['seconds']:.0f} s")
+    print(f"wrote {summary_path} and {args.bench_out} in {summary['seconds']:.0f} s")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ from mbrl_agents.bench.agents import AGENT_DECISIONS
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "bench.py"
 SECTIONS = ("envs", "ilqr_mpc", "ilqr_batch", "cem_mpc", "ilqr_scaling", "peers", "models_ensemble",
-            "models_gp", "agents")
+            "models_gp", "agents", "ball_paddle_agents")
 
 
 @pytest.mark.slow

@@ -16,7 +16,7 @@ from mbrl_agents.bench.harness import DEFAULT_OUT, Opts, Section, report_markdow
 
 ROOT = Path(__file__).resolve().parent.parent
 ORDER = ("envs", "ilqr_mpc", "ilqr_batch", "cem_mpc", "ilqr_scaling", "peers", "models_ensemble", "models_gp",
-         "pilco", "agents", "mujoco", "threads", "comparison")
+         "pilco", "agents", "mujoco", "ball_paddle_agents", "threads", "comparison")
 
 
 def test_registry_order_and_sections() -> None:

@@ -16,6 +16,7 @@ from mbrl_agents.configs import build_config
 from mbrl_agents.models.base import ForwardModel
 from mbrl_agents.models.ensemble import EnsembleConfig, GaussianEnsemble
 from mbrl_agents.models.gp import GPConfig, GPDynamics
+from mbrl_agents.models.structured import StructuredModel, make_structure
 
 #: The ensemble the agents use unless told otherwise: PETS' 5 members, but 3 x 64 units (the
 #: pendulums need no more, and every unit costs planning time), and minibatches of 32 with up to
@@ -41,6 +42,20 @@ def ensemble_overrides(ensemble: EnsembleConfig | dict[str, Any] | None) -> dict
     if isinstance(ensemble, EnsembleConfig):
         return {k: v for k, v in asdict(ensemble).items() if k != "device"}
     return dict(ensemble or {})
+
+
+def ensemble_model(obs_dim: int, act_dim: int, config: EnsembleConfig,
+                   structure: str | None = None) -> GaussianEnsemble | StructuredModel:
+    """The ensemble an agent plans on: over the whole observation, or completing a registered
+    :mod:`~mbrl_agents.models.structured` structure (which names the dims the ensemble learns).
+
+    Raises:
+        ValueError: for an unknown structure, or one the env's sizes do not fit.
+    """
+    if not structure:
+        return GaussianEnsemble(obs_dim, act_dim, config)
+    known = make_structure(structure, obs_dim, act_dim)
+    return StructuredModel(known, GaussianEnsemble(len(known.learned_dims), act_dim, config), structure)
 
 
 def _ensemble(obs_dim: int, act_dim: int, overrides: dict[str, Any], seed: int,
@@ -72,4 +87,4 @@ def build_forward_model(kind: str, obs_dim: int, act_dim: int, overrides: dict[s
 
 
 __all__ = ["DEFAULT_ENSEMBLE", "FORWARD_MODELS", "build_forward_model", "ensemble_config",
-           "ensemble_overrides"]
+           "ensemble_model", "ensemble_overrides"]

@@ -52,10 +52,11 @@ from mbrl_agents.agents.base import (
     make_world_model,
     spaces_spec,
 )
-from mbrl_agents.agents.forward_models import ensemble_config, ensemble_overrides
+from mbrl_agents.agents.forward_models import ensemble_config, ensemble_model, ensemble_overrides
 from mbrl_agents.configs import plain
 from mbrl_agents.models.ensemble import EnsembleConfig, GaussianEnsemble
 from mbrl_agents.models.reward import TransitionRewardFn
+from mbrl_agents.models.structured import StructuredModel
 from mbrl_agents.models.termination import TerminationFn
 from mbrl_agents.models.world_model import WorldModel
 from mbrl_agents.threads import ThreadScope, resolve_threads
@@ -234,6 +235,11 @@ class MixedReplayBuffer:
 # --------------------------------------------------------------------------------------------
 
 
+def _ensemble_of(model: GaussianEnsemble | StructuredModel) -> GaussianEnsemble:
+    """The ensemble itself, or the learned part of a structured model."""
+    return model.ensemble if isinstance(model, StructuredModel) else model
+
+
 class MBPO(SafeLoad, ThreadScope, SAC):
     """MBPO: SAC trained on real and short model-branched transitions (``--algo mbpo``).
 
@@ -248,6 +254,8 @@ class MBPO(SafeLoad, ThreadScope, SAC):
             (capacity ``rollouts_per_step * max k * model_retain_steps``).
         ensemble: :class:`~mbrl_agents.models.ensemble.EnsembleConfig` or overrides of
             :data:`~mbrl_agents.agents.forward_models.DEFAULT_ENSEMBLE` (5 members, 3 x 128 SiLU).
+        structure: known physics for part of the state (a registered
+            :mod:`~mbrl_agents.models.structured` structure, e.g. ``"ball_paddle"``), or None.
         reward: :class:`~mbrl_agents.models.reward.RewardConfig` overrides, for envs without a
             known reward.
         learning_starts: uniform-random env steps before the first model fit and SAC update.
@@ -287,7 +295,8 @@ class MBPO(SafeLoad, ThreadScope, SAC):
     def __init__(self, env: GymEnv | str | None, rollout_length: int | list[int] | tuple[int, ...] = 1,
                  rollouts_per_step: int = 400, real_ratio: float = 0.05, model_train_freq: int = 250,
                  model_retain_steps: int = 1000, ensemble: EnsembleConfig | dict[str, Any] | None = None,
-                 reward: dict[str, Any] | None = None, learning_starts: int = 1000, gradient_steps: int = 20,
+                 structure: str | None = None, reward: dict[str, Any] | None = None,
+                 learning_starts: int = 1000, gradient_steps: int = 20,
                  batch_size: int = 256, buffer_size: int = 1_000_000, learning_rate: float | Any = 3e-4,
                  gamma: float = 0.99, tau: float = 0.005, ent_coef: str | float = "auto",
                  target_entropy: str | float = "auto", train_freq: int | tuple[int, str] = 1,
@@ -330,6 +339,7 @@ class MBPO(SafeLoad, ThreadScope, SAC):
         self.model_train_freq = int(model_train_freq)
         self.model_retain_steps = int(model_retain_steps)
         self.ensemble = plain(dict(ensemble or {}))
+        self.structure = structure or None
         self.reward = plain(dict(reward or {}))
         ensemble_config(self.ensemble, 0, torch.device("cpu"))  # fail early on unknown keys
         self.threads = threads
@@ -367,10 +377,12 @@ class MBPO(SafeLoad, ThreadScope, SAC):
         obs_dim = int(np.prod(self.observation_space.shape))
         act_dim = int(np.prod(self.action_space.shape))
         seed = int(self.seed or 0)
-        ensemble = GaussianEnsemble(obs_dim, act_dim, ensemble_config(self.ensemble, seed, self.device))
+        config = ensemble_config(self.ensemble, seed, self.device)
+        ensemble = ensemble_model(obs_dim, act_dim, config, getattr(self, "structure", None))
         env_kwargs = getattr(self, "env_kwargs", {})  # absent in files saved before it was kept
         self.world_model = make_world_model(ensemble, obs_dim, act_dim, self.env_id, env_kwargs, self.reward,
-                                            seed, ensemble.device, reward_fn=getattr(self, "reward_fn", None),
+                                            seed, _ensemble_of(ensemble).device,
+                                            reward_fn=getattr(self, "reward_fn", None),
                                             termination_fn=getattr(self, "termination_fn", None))
         capacity = self.rollouts_per_step * max(self.rollout_length[2:]) * self.model_retain_steps
         self.model_buffer = ModelReplayBuffer(capacity, self.observation_space, self.action_space,

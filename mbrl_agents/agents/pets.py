@@ -15,11 +15,17 @@ import torch
 from torch import Tensor
 
 from mbrl_agents.agents.base import ModelBasedAlgorithm, MPCPolicy
-from mbrl_agents.agents.forward_models import DEFAULT_ENSEMBLE, ensemble_config, ensemble_overrides
+from mbrl_agents.agents.forward_models import (
+    DEFAULT_ENSEMBLE,
+    ensemble_config,
+    ensemble_model,
+    ensemble_overrides,
+)
 from mbrl_agents.configs import build_config
 from mbrl_agents.control import CEMConfig, ICEMConfig, MPPIConfig, cem, icem, mppi
 from mbrl_agents.control.mpc import MPC, MPCConfig
 from mbrl_agents.models.ensemble import EnsembleConfig, GaussianEnsemble
+from mbrl_agents.models.structured import StructuredModel
 from mbrl_agents.types import PlanResult
 
 PLANNERS: dict[str, Any] = {"icem": (icem, ICEMConfig), "cem": (cem, CEMConfig), "mppi": (mppi, MPPIConfig)}
@@ -34,11 +40,15 @@ class PETSPolicy(MPCPolicy):
         planner_config: overrides of the planner's config (``population``, ``iterations`` ...);
             ``init_std`` / ``noise_sigma`` default to half the half-width of the action box.
         particles: K per sample, a multiple of the number of elites (1 for mean propagation).
+        structure: a registered :mod:`~mbrl_agents.models.structured` structure (known physics
+            for part of the state; the ensemble learns the rest), or None.
     """
 
     def __init__(self, *args: Any, planner: str = "icem", planner_config: dict[str, Any] | None = None,
-                 particles: int = 5, ensemble: dict[str, Any] | None = None, **kwargs: Any) -> None:
+                 particles: int = 5, ensemble: dict[str, Any] | None = None, structure: str | None = None,
+                 **kwargs: Any) -> None:
         self.ensemble_overrides = dict(ensemble or {})
+        self.structure = structure or None
         if planner not in PLANNERS:
             raise ValueError(f"unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
         self.planner_name = planner
@@ -61,14 +71,16 @@ class PETSPolicy(MPCPolicy):
         self.mid = (0.5 * (self.u_low + self.u_high)).to(self.dtype)
         self._rows = [0]  # a list: assigning an attribute of an nn.Module costs ~10 us per model step
 
-    def _build_model(self) -> GaussianEnsemble:
-        return GaussianEnsemble(self.obs_dim, self.act_dim,
-                                ensemble_config(self.ensemble_overrides, self.seed_value, self.device))
+    def _build_model(self) -> GaussianEnsemble | StructuredModel:
+        config = ensemble_config(self.ensemble_overrides, self.seed_value, self.device)
+        return ensemble_model(self.obs_dim, self.act_dim, config, self.structure)
 
     @property
     def ensemble(self) -> GaussianEnsemble:
-        """The probabilistic ensemble (the world model's forward model)."""
-        return self.model_as(GaussianEnsemble)
+        """The probabilistic ensemble (the world model's forward model, or the learned part of a
+        structured one)."""
+        model = self.world_model.model
+        return model.ensemble if isinstance(model, StructuredModel) else self.model_as(GaussianEnsemble)
 
     def _new_mpc(self) -> MPC:
         # iCEM's shifted elites warm-start the next decision beside the shifted plan
@@ -79,9 +91,10 @@ class PETSPolicy(MPCPolicy):
     def step(self, x: Tensor, u: Tensor) -> Tensor:
         """One model step of the planner's rollouts (TS-infinity particles or the mean)."""
         self._rows[0] += x.shape[:-1].numel()
+        model: Any = self.world_model.model  # the ensemble, or a structured model around it
         if self.particles > 1:
-            return self.ensemble.sample_particles(x, u, self.generator)
-        return self.ensemble.predict_mean(x, u)
+            return model.sample_particles(x, u, self.generator)  # type: ignore[no-any-return]
+        return model.predict_mean(x, u)  # type: ignore[no-any-return]
 
     def _solve(self, x0: Tensor, U0: Tensor, **warm: Tensor) -> PlanResult:
         self._rows[0] = 0
@@ -109,6 +122,8 @@ class PETS(ModelBasedAlgorithm):
         ensemble: :class:`~mbrl_agents.models.ensemble.EnsembleConfig` or a dict of overrides of
             :data:`DEFAULT_ENSEMBLE`.
         planner_config: further planner settings (e.g. ``num_elites``, ``beta``, ``lambda_``).
+        structure: known physics for part of the state (:data:`~mbrl_agents.models.structured.STRUCTURES`,
+            e.g. ``"ball_paddle"``); the ensemble learns the other dims. None: a black box.
         learning_starts: uniform-random steps before the first fit.
         refit_every: refit the ensemble every this many env steps.
         reward: :class:`~mbrl_agents.models.reward.RewardConfig` overrides for envs without a
@@ -124,7 +139,7 @@ class PETS(ModelBasedAlgorithm):
                  iterations: int = 3, particles: int = 5,
                  ensemble: EnsembleConfig | dict[str, Any] | None = None,
                  planner_config: dict[str, Any] | None = None, learning_starts: int = 200,
-                 refit_every: int = 50, reward: dict[str, Any] | None = None,
+                 refit_every: int = 50, reward: dict[str, Any] | None = None, structure: str | None = None,
                  buffer_size: int = 1_000_000, tensorboard_log: str | None = None, verbose: int = 0,
                  device: torch.device | str = "auto", seed: int | None = None, policy: Any = None,
                  threads: int | str | None = "auto", _init_setup_model: bool = True) -> None:
@@ -132,7 +147,7 @@ class PETS(ModelBasedAlgorithm):
                           **(planner_config or {})}
         policy_kwargs = {"horizon": int(horizon), "planner": planner, "planner_config": planner_config,
                          "particles": int(particles), "ensemble": ensemble_overrides(ensemble),
-                         "reward": dict(reward or {})}
+                         "reward": dict(reward or {}), "structure": structure}
         super().__init__(env, policy_kwargs=policy_kwargs, learning_starts=learning_starts,
                          refit_every=refit_every, buffer_size=buffer_size, tensorboard_log=tensorboard_log,
                          verbose=verbose, device=device, seed=seed, policy=policy, threads=threads,

@@ -30,6 +30,11 @@ Sections:
     mujoco         a PETS decision on InvertedDoublePendulum-v5 (automatic settings) with exact vs learned
                    reward and termination (target <= 1.5x), Pendulum-v1 at the same planner size, and
                    warm-started refits at 1,000 and 5,000 transitions (target <= 1 s per 1,000).
+    ball_paddle_agents
+                   mbrl/BallPaddle-v0: one-step error in flight and at contacts of the plain ensemble
+                   and of the structured model (the ball as known physics), a PETS decision at the
+                   shipped settings (target <= 5/3 of Pendulum-v1's), and the structured model's
+                   warm refit at 5,000 transitions (target <= 2 s).
     threads        (only with ``--only threads``) the same PETS / iLQR training job through
                    ``scripts/train.py`` and through plain Python with no thread variables set
                    (the agents' ``threads="auto"``); target: plain Python within 1.3x.
@@ -58,6 +63,7 @@ from pathlib import Path
 
 from mbrl_agents.bench import (
     agents,
+    ball_paddle_agents,
     comparison,
     envs,
     ilqr,
@@ -83,6 +89,8 @@ SECTIONS: dict[str, Section] = {s.name: s for s in (
     Section("pilco", pilco.bench_pilco, pilco.REPORT_FIELDS),
     Section("agents", agents.bench_agents, agents.REPORT_FIELDS, agents.NOTES),
     Section("mujoco", mujoco.bench_mujoco, mujoco.REPORT_FIELDS),
+    Section("ball_paddle_agents", ball_paddle_agents.bench_ball_paddle_agents,
+            ball_paddle_agents.REPORT_FIELDS),
     Section("threads", threads.bench_threads, threads.REPORT_FIELDS),
     Section("comparison", comparison.bench_comparison, comparison.REPORT_FIELDS),
 )}

@@ -22,3 +22,35 @@ mbrl/PendulumSwingUp-v0:
   # steps; 200 gave 250, and a model that learned the top too late for one seed in three
   learning_starts: 100
   refit_every: 50
+# mbrl/BallPaddle-v0, one entry per action mode (an entry `ID@key=value` is used when the env is
+# made with those arguments; the plain id is the default torque mode). The ball is known physics
+# (structure ball_paddle: flight, contacts with identified restitution, contact time and friction;
+# envs/ball_paddle_model.py) and the ensemble learns only the arm: the plain black-box ensemble
+# predicted the ball's velocity after a contact with an error of 2-5x the spread of its one-step
+# change (bench section ball_paddle_agents). Horizon 25 steps = 0.5 s, one flight to the 0.30 m
+# apex; otherwise the automatic settings for a 21-D, 3-D-action terminating task (5 x 3 x 128
+# ensemble, warm-started refits every 250 steps). The three modes share these settings on purpose:
+# the action-mode study (results/ball_paddle/) compares the modes, not per-mode tuning.
+mbrl/BallPaddle-v0: &ball_paddle
+  structure: ball_paddle
+  horizon: 25
+  population: 100
+  iterations: 3
+  particles: 5
+  planner_config:
+    beta: 0.0
+  learning_starts: 200
+  refit_every: 250
+  ensemble:
+    members: 5
+    hidden: [128, 128, 128]
+    batch_size: 32
+    epochs: 200
+    patience: 20
+    min_logvar_init: -15.0
+    warm_start: true
+    warm_steps: 150
+    warm_after: 1000
+mbrl/BallPaddle-v0@action_mode=torque: *ball_paddle
+mbrl/BallPaddle-v0@action_mode=joint_acc: *ball_paddle
+mbrl/BallPaddle-v0@action_mode=opspace_acc: *ball_paddle

@@ -1,0 +1,321 @@
+"""The ball of ``mbrl/BallPaddle-v0`` as known physics: flight, impacts on the paddle, and their
+identified restitution and friction -- the structure a learned arm model completes.
+
+The ensemble learns the arm (observation dims 9-20: the paddle top's position and velocity and the
+joints; a 2.7 g ball does not move a 3.9 kg arm) and :class:`BallPaddleStructure` predicts the ball
+(dims 0-8) from it:
+
+- **Flight**: MuJoCo's semi-implicit Euler over the ``FRAME_SKIP`` physics steps of ``h`` = 1 ms,
+  which is exact for the free ball (no air, no damping): after ``k`` steps ``p + k h v - g h^2
+  k (k + 1) / 2 z`` and ``v - k h g z``; the spin stays.
+- **The paddle within a step**: the cubic Hermite path between its position and velocity now and
+  those the arm model predicts for the end of the step.
+- **Impact**: at the first physics step where the ball's underside reaches the paddle's top face
+  while over it (horizontally within :data:`~envs.ball_paddle.PADDLE_RADIUS`) and approaching it.
+  Relative to the paddle, the normal velocity reverses with restitution ``e``; an impulse along
+  the paddle removes the share ``kappa`` of the contact point's slip ``v_xy + (omega x (-R z))_xy``
+  (``kappa`` = 2/5 ends in rolling for a hollow sphere, whose ``I = 2/3 m R^2``), and its torque
+  changes the spin by ``3 / (2 R) (dv_y, -dv_x, 0)``. The ball restarts on the paddle surface and
+  flies for the rest of the step.
+
+MuJoCo has no restitution coefficient (the bounce is a spring-damper over 6-7 ms, and the paddle
+gives way a little), so :meth:`BallPaddleStructure.fit` identifies ``e`` and ``kappa`` by least
+squares on the impacts in the data (given the true paddle motion), and the residual spread of the
+ball dims in flight and at impacts becomes the structure's noise.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from envs.ball_paddle import BALL_RADIUS, FALL_DEPTH, FRAME_SKIP, GRAVITY, OBS_DIM, PADDLE_RADIUS
+from mbrl_agents.models.data import Transitions
+
+#: Physics step of the env (s).
+PHYSICS_STEP = 0.001
+#: What the structure assumes before it has seen this many impacts.
+MIN_CONTACTS = 5
+#: Grids searched for the restitution and the removed share of slip.
+RESTITUTION_GRID = (0.5, 1.0, 51)
+CONTACT_TIME_GRID = (0.003, 0.010, 15)
+SLIP_GRID = (0.0, 1.0, 51)
+#: Rows whose ball underside is this close to the paddle's plane (m) at the start or the end of a
+#: step (in flight) get the contact model, unless the ball is already below the paddle (a terminal
+#: state). Within a step the gap is a cubic between those ends; it dips below them by at most
+#: ``T |v0 - v1| / 8`` (the paddle's cubic overshoots its chord by that), 2 mm at a velocity change
+#: of 0.8 m/s in one step (40 m/s^2, the largest commanded acceleration).
+NEAR_GAP = 0.01
+#: Floor of the noise standard deviations.
+MIN_NOISE = 1e-6
+#: The noise of an impact before any was seen: 5 mm, 0.2 m/s, 5 rad/s per dim.
+UNSEEN_CONTACT_NOISE = torch.tensor([0.005] * 3 + [0.2] * 3 + [5.0] * 3, dtype=torch.float64)
+
+
+class BallPaddleStructure:
+    """The ball of ``mbrl/BallPaddle-v0`` (any action mode: it reads only the arm's motion).
+
+    Args:
+        obs_dim: must be 21.
+        act_dim: must be 3.
+        restitution: ``e`` until fitted (0.83 is what the scripted juggler assumes).
+        slip_removed: ``kappa`` until fitted.
+    """
+
+    learned_dims: tuple[int, ...] = tuple(range(9, OBS_DIM))
+
+    def __init__(self, obs_dim: int = OBS_DIM, act_dim: int = 3, restitution: float = 0.85,
+                 contact_time: float = 0.0063, slip_removed: float = 0.4) -> None:
+        if (obs_dim, act_dim) != (OBS_DIM, 3):
+            raise ValueError(f"the ball_paddle structure is for mbrl/BallPaddle-v0's {OBS_DIM}-D "
+                             "observations "
+                             f"and 3-D actions, got {obs_dim}-D and {act_dim}-D")
+        self.restitution = float(restitution)
+        self.contact_time = float(contact_time)
+        self.slip_removed = float(slip_removed)
+        self.noise_flight = torch.full((9,), MIN_NOISE, dtype=torch.float64)
+        self.noise_contact = UNSEEN_CONTACT_NOISE.clone()
+        self.contacts_seen = 0
+        self._cache: dict[tuple[Any, ...], tuple[Tensor, Tensor, Tensor]] = {}
+        self._noise: dict[tuple[Any, ...], tuple[Tensor, Tensor]] = {}  # per dtype and device
+
+    # ------------------------------------------------------------------ the physics
+
+    def _grid(self, ref: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Per physics step ``k = 0..S``: time ``t_k = k h``, powers ``(4, S+1)`` of it, ``k (k+1) / 2``."""
+        key = (ref.dtype, ref.device)
+        if key not in self._cache:
+            k = torch.arange(FRAME_SKIP + 1, dtype=ref.dtype, device=ref.device)
+            t = k * PHYSICS_STEP
+            self._cache[key] = (t, torch.stack((torch.ones_like(t), t, t * t, t**3)), k * (k + 1) / 2)
+        return self._cache[key]
+
+    def ball_next(self, x: Tensor, paddle_next: Tensor, restitution: Tensor | float | None = None,
+                  contact_time: Tensor | float | None = None,
+                  slip_removed: Tensor | float | None = None) -> tuple[Tensor, Tensor]:
+        """The ball's next state and whether it touched the paddle during the step.
+
+        Args:
+            x: ``(..., 21)`` observations.
+            paddle_next: ``(..., 6)`` the paddle top's position and velocity at the end of the step.
+            restitution: ``e`` (default: the identified one); tensors broadcast against the batch.
+            contact_time: how long a contact lasts (s; default: the identified one).
+            slip_removed: ``kappa`` (default: the identified one).
+
+        Returns:
+            ``ball (..., 9)`` (position, velocity, spin) and ``contact (...)`` booleans.
+        """
+        e = self.restitution if restitution is None else restitution
+        tc = self.contact_time if contact_time is None else contact_time
+        kappa = self.slip_removed if slip_removed is None else slip_removed
+        if any(isinstance(v, Tensor) for v in (e, tc, kappa)):  # a grid of parameters: every row
+            return self._step(x, paddle_next, e, tc, kappa)
+        # the planners' case: only rows whose ball comes near the paddle need the contact model
+        S, h, g = FRAME_SKIP, PHYSICS_STEP, GRAVITY
+        T = S * h
+        pb, vb = x[..., 0:3], x[..., 3:6]
+        drop_z = torch.zeros_like(pb[..., :1]).expand(pb.shape).clone()
+        drop_z[..., 2] = g * h * h * S * (S + 1) / 2
+        free = torch.cat((pb + T * vb - drop_z, vb - (drop_z / (h * (S + 1) / 2)), x[..., 6:9]), dim=-1)
+        gap0 = pb[..., 2] - BALL_RADIUS - x[..., 11]
+        gap1 = free[..., 2] - BALL_RADIUS - paddle_next[..., 2]
+        # (a ball already below the paddle has ended the episode: it only falls on)
+        near = (torch.minimum(gap0, gap1) < NEAR_GAP) & (gap0 > -(FALL_DEPTH + 2 * BALL_RADIUS))
+        touch = torch.zeros_like(near)
+        if not bool(near.any()):
+            return free, touch
+        rows = near.nonzero(as_tuple=True)
+        ball_near, touch_near = self._step(x[rows], paddle_next[rows], e, tc, kappa)
+        return free.index_put(rows, ball_near), touch.index_put(rows, touch_near)
+
+    def _step(self, x: Tensor, paddle_next: Tensor, e: Tensor | float, tc: Tensor | float,
+              kappa: Tensor | float) -> tuple[Tensor, Tensor]:
+        """:meth:`ball_next` on every row (flight and contacts), in TorchScript (:func:`_contact_step`)."""
+        t, powers, drop = self._grid(x)
+
+        def param(v: Tensor | float) -> Tensor:
+            return torch.as_tensor(v, dtype=x.dtype, device=x.device)
+
+        return _scripted()(x, paddle_next, param(e), param(tc), param(kappa), t, powers, drop, FRAME_SKIP,
+                           PHYSICS_STEP, GRAVITY, BALL_RADIUS, PADDLE_RADIUS)
+
+    def complete(self, x: Tensor, u: Tensor, learned_next: Tensor) -> tuple[Tensor, Tensor]:
+        """The next observation ``(..., 21)`` from the arm's next dims 9-20, and the ball's noise."""
+        ball, impact = self.ball_next(x, learned_next[..., 0:6])
+        key = (ball.dtype, ball.device)
+        if key not in self._noise:
+            self._noise[key] = (self.noise_flight.to(ball), self.noise_contact.to(ball))
+        flight, contact = self._noise[key]
+        std = torch.where(impact[..., None], contact, flight)
+        return (torch.cat((ball, learned_next), dim=-1),
+                torch.cat((std, torch.zeros_like(learned_next)), dim=-1))
+
+    # ------------------------------------------------------------------ identification
+
+    def fit(self, data: Transitions) -> dict[str, float]:
+        """Identifies ``e``, the contact time and ``kappa`` on the contacts in ``data``, and the noise.
+
+        ``e`` and the contact time minimise the squared error of the ball's vertical velocity after
+        the steps with a contact (a grid search, with the paddle's true motion), ``kappa`` then that
+        of its horizontal velocity and spin; with fewer than :data:`MIN_CONTACTS` contacts all keep
+        their values.
+
+        Returns:
+            ``restitution``, ``contact_time_ms``, ``slip_removed``, ``contacts``, and the ball's
+            one-step RMSE (given the true paddle motion) in flight and at contacts:
+            ``ball_rmse_{pos,vel}_{flight,contact}``.
+        """
+        x = data.obs.to(torch.float64)
+        nxt = data.next_obs.to(torch.float64)
+        target = nxt[:, :9]
+        _, touch = self.ball_next(x, nxt[:, 9:15])
+        n_touch = int(touch.sum())
+        if n_touch >= MIN_CONTACTS:
+            xi, pi, ti = x[touch], nxt[touch, 9:15], target[touch]
+            es = torch.linspace(*RESTITUTION_GRID, dtype=torch.float64)
+            ts = torch.linspace(*CONTACT_TIME_GRID, dtype=torch.float64)
+            ee, tt = (v.reshape(-1, 1) for v in torch.meshgrid(es, ts, indexing="ij"))
+            G = len(ee)
+            ball, _ = self.ball_next(xi.expand(G, *xi.shape), pi.expand(G, *pi.shape), restitution=ee,
+                                     contact_time=tt, slip_removed=self.slip_removed)
+            best = int((ball[..., 5] - ti[:, 5]).square().mean(-1).argmin())
+            self.restitution, self.contact_time = float(ee[best, 0]), float(tt[best, 0])
+            ks = torch.linspace(*SLIP_GRID, dtype=torch.float64)[:, None, None]
+            ball, _ = self.ball_next(xi.expand(len(ks), *xi.shape), pi.expand(len(ks), *pi.shape),
+                                     slip_removed=ks)
+            scale = torch.tensor([1.0, 1.0, BALL_RADIUS, BALL_RADIUS], dtype=torch.float64)
+            err = (ball[..., [3, 4, 6, 7]] - ti[:, [3, 4, 6, 7]]) * scale
+            self.slip_removed = float(ks[err.square().sum(-1).mean(-1).argmin(), 0, 0])
+        self.contacts_seen = n_touch
+        ball, touch = self.ball_next(x, nxt[:, 9:15])
+        res = ball - target
+        metrics: dict[str, float] = {"restitution": self.restitution,
+                                     "contact_time_ms": 1000 * self.contact_time,
+                                     "slip_removed": self.slip_removed, "contacts": float(n_touch)}
+        for name, rows in (("flight", ~touch), ("contact", touch)):
+            if bool(rows.any()):
+                r = res[rows]
+                noise = r.std(0, correction=0) if len(r) > 1 else r.abs()[0]
+                if name == "flight":
+                    self.noise_flight = noise.clamp_min(MIN_NOISE)
+                else:
+                    self.noise_contact = noise.clamp_min(MIN_NOISE)
+                metrics[f"ball_rmse_pos_{name}"] = float(r[:, 0:3].square().mean().sqrt())
+                metrics[f"ball_rmse_vel_{name}"] = float(r[:, 3:6].square().mean().sqrt())
+        if n_touch == 0:  # nothing seen yet: the prior spread of a contact
+            self.noise_contact = torch.maximum(self.noise_flight, UNSEEN_CONTACT_NOISE)
+        self._noise.clear()
+        return metrics
+
+    def state_dict(self) -> dict[str, Any]:
+        """``e``, ``kappa``, the noise and the number of impacts seen."""
+        return {"restitution": self.restitution, "contact_time": self.contact_time,
+                "slip_removed": self.slip_removed,
+                "noise_flight": self.noise_flight.clone(), "noise_contact": self.noise_contact.clone(),
+                "contacts_seen": self.contacts_seen}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restores :meth:`state_dict`."""
+        self.restitution = float(state["restitution"])
+        self.contact_time = float(state["contact_time"])
+        self.slip_removed = float(state["slip_removed"])
+        self.noise_flight = state["noise_flight"].to(torch.float64)
+        self.noise_contact = state["noise_contact"].to(torch.float64)
+        self.contacts_seen = int(state["contacts_seen"])
+        self._noise.clear()
+
+
+
+def _contact_step(x: Tensor, paddle_next: Tensor, e: Tensor, tc: Tensor, kappa: Tensor, t: Tensor,
+                  powers: Tensor, drop: Tensor, S: int, h: float, g: float, R: float,
+                  radius: float) -> tuple[Tensor, Tensor]:
+    """The ball's step on every row: flight, and a contact with the paddle where it reaches it.
+
+    ``e``, ``tc`` and ``kappa`` are tensors that broadcast against the batch (0-dim for one value);
+    ``t``, ``powers`` and ``drop`` are :meth:`BallPaddleStructure._grid`; ``S`` physics steps of
+    ``h`` s per env step, gravity ``g``, ball radius ``R``, paddle radius ``radius`` (TorchScript
+    takes no globals). Compiled by TorchScript on first use (:func:`_scripted`): in eager mode its
+    ~150 small tensor ops cost more than the arm's ensemble.
+    """
+    T = S * h
+    pb, vb, wb = x[..., 0:3], x[..., 3:6], x[..., 6:9]
+    p0, v0 = x[..., 9:12], x[..., 12:15]
+    p1, v1 = paddle_next[..., 0:3], paddle_next[..., 3:6]
+    # the paddle's cubic p(tau) = c0 + c1 tau + c2 tau^2 + c3 tau^3 through (p0, v0) and (p1, v1)
+    c2 = (3 * (p1 - p0) - (2 * v0 + v1) * T) / T**2
+    c3 = (2 * (p0 - p1) + (v0 + v1) * T) / T**3
+    # the underside's gap to the paddle's plane on the physics-step grid (..., S+1)
+    coef_z = torch.stack((pb[..., 2] - R - p0[..., 2], vb[..., 2] - v0[..., 2], -c2[..., 2], -c3[..., 2]),
+                         -1)
+    gap = coef_z @ powers - g * h * h * drop
+    # contact at the start (the last step ended inside it), or from the first crossing of the plane
+    cross = (gap[..., 1:] <= 0) & (gap[..., :-1] > 0)
+    k = cross.to(x.dtype).argmax(-1)  # the crossing lies in (t_k, t_k+1]
+    g0 = torch.gather(gap, -1, k[..., None])[..., 0]
+    g1 = torch.gather(gap, -1, (k + 1)[..., None])[..., 0]
+    started = gap[..., 0] <= 0
+    frac = g0 / (g0 - g1).clamp_min(1e-12)
+    t_in = torch.where(started, torch.zeros_like(g0), (k.to(x.dtype) + frac) * h)
+    # ... where the ball is over the paddle
+    tt = t_in[..., None]
+    pp, pv = p0 + tt * (v0 + tt * (c2 + tt * c3)), v0 + tt * (2 * c2 + 3 * tt * c3)
+    ball_xy = pb[..., :2] + t_in[..., None] * vb[..., :2]
+    over = (ball_xy - pp[..., :2]).square().sum(-1) <= radius * radius
+    inside = started & over
+    crossed = cross.any(-1) & ~started & over
+    touch = inside | crossed
+    t_in = torch.where(touch, t_in, torch.full_like(t_in, T))
+    # the ball when the contact begins (continuous flight to t_in)
+    ball_v = vb.clone()
+    ball_v[..., 2] = vb[..., 2] - g * t_in
+    rel_v = ball_v - pv
+    # onset (not a continuing contact): friction's impulse on the slip of the contact point
+    slip = rel_v[..., :2] + torch.stack((-R * wb[..., 1], R * wb[..., 0]), dim=-1)
+    dv = torch.where(crossed[..., None], -kappa * slip, torch.zeros_like(slip))
+    new_w = wb.clone()
+    new_w[..., 0] = wb[..., 0] + 1.5 / R * dv[..., 1]
+    new_w[..., 1] = wb[..., 1] - 1.5 / R * dv[..., 0]
+    vxy = ball_v[..., :2] + dv
+    # the normal motion inside the contact: a damped spring, delta = gap, from (delta_c, v_c)
+    delta_c = torch.where(inside, gap[..., 0], torch.zeros_like(g0))
+    v_c = rel_v[..., 2]
+    wd = math.pi / tc
+    sigma = -torch.log(e) / tc
+    B = (v_c + sigma * delta_c) / wd
+    theta_exit = torch.remainder(torch.atan2(B, delta_c) - 0.5 * math.pi, 2 * math.pi)
+    theta_exit = torch.where(theta_exit <= 0, torch.full_like(theta_exit, math.pi), theta_exit)
+    dur = torch.minimum(theta_exit / wd, (T - t_in).clamp_min(0.0))  # time in contact within the step
+    th = wd * dur
+    damp = torch.exp(-sigma * dur)
+    cos, sin = torch.cos(th), torch.sin(th)
+    delta_end = damp * (delta_c * cos + B * sin)
+    vrel_end = damp * ((wd * B - sigma * delta_c) * cos - (sigma * B + wd * delta_c) * sin)
+    t_out = t_in + dur
+    tt = t_out[..., None]
+    qp, qv = p0 + tt * (v0 + tt * (c2 + tt * c3)), v0 + tt * (2 * c2 + 3 * tt * c3)
+    # after the contact (if it ends within the step): flight for the rest
+    rest = (T - t_out).clamp_min(0.0)
+    out_vz = qv[..., 2] + vrel_end
+    end_z = qp[..., 2] + R + delta_end + rest * out_vz - 0.5 * g * rest * rest
+    end_xy = pb[..., :2] + t_in[..., None] * vb[..., :2] + (T - t_in)[..., None] * vxy
+    bounced = torch.cat((end_xy, end_z[..., None], vxy, (out_vz - g * rest)[..., None], new_w), dim=-1)
+    free = torch.cat((pb, vb, wb), dim=-1).clone()
+    free[..., 0:3] += T * vb
+    free[..., 2] -= g * h * h * S * (S + 1) / 2
+    free[..., 5] -= g * T
+    return torch.where(touch[..., None], bounced, free), touch
+
+
+_SCRIPTED: list[Any] = []
+
+
+def _scripted() -> Any:
+    """:func:`_contact_step`, compiled once by TorchScript."""
+    if not _SCRIPTED:
+        _SCRIPTED.append(torch.jit.script(_contact_step))
+    return _SCRIPTED[0]
+
+__all__ = ["BallPaddleStructure"]

@@ -1,0 +1,176 @@
+"""Section ``ball_paddle_agents``: what a model-based agent needs on ``mbrl/BallPaddle-v0``.
+
+- ``accuracy``: one-step error of the plain ensemble and of the structured model (the ball as
+  known physics, :mod:`envs.ball_paddle_model`, the arm learned) on held-out transitions of the
+  scripted juggler with action noise (``opspace_acc``), split into steps in flight and steps with
+  a ball--paddle contact (the ball's vertical velocity changes by more than 0.05 m/s beyond
+  gravity's). Errors are RMSEs in units of the spread of each dim's one-step change.
+- ``decision``: a PETS decision at the shipped BallPaddle settings (``joint_acc``), plain and
+  structured, beside ``Pendulum-v1`` at its shipped settings; closed loop on the real env after a
+  fit on random transitions. Target (issue 15): 50 ms where the ``Pendulum-v1`` decision takes
+  30 ms, i.e. at most 5/3 of it on the same machine.
+- ``refit``: the structured model's fit at 5,000 transitions of the juggler: from scratch (the
+  schedule's first fit), then warm-started on 10 % more (what a refit of the schedule sees).
+  Target: a warm refit <= 2 s.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from typing import Any
+
+from mbrl_agents.bench.harness import Opts, Row
+
+REPORT_FIELDS = ("part", "model", "env", "population", "horizon", "median_ms", "p90_ms", "ratio_vs_pendulum",
+                 "ball_vel_flight", "ball_vel_contact", "ball_pos_contact", "arm_flight", "N", "cold_s",
+                 "warm_s", "target", "meets_target", "load_1min")
+"""Columns of the section's Markdown table."""
+
+ENV = "mbrl/BallPaddle-v0"
+MODE = "joint_acc"
+DECISION_RATIO_TARGET = 50.0 / 30.0
+REFIT_TARGET_S = 2.0
+
+
+def juggling_transitions(n: int, seed: int, mode: str = "opspace_acc") -> Any:
+    """``n`` transitions of the scripted juggler (``opspace_acc``) with Gaussian action noise of a
+    per-episode scale in {0.05, 0.2, 0.5}: flights and contacts. Returns a :class:`Transitions`."""
+    import gymnasium as gym
+    import numpy as np
+    import torch
+
+    import envs  # noqa: F401
+    from envs.ball_paddle_scripted import ScriptedJuggler
+    from mbrl_agents.models.data import Transitions
+
+    env = gym.make(ENV, action_mode=mode)
+    juggler, rng = ScriptedJuggler(), np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    sigma, rows = 0.2, []  # type: ignore[var-annotated]
+    while len(rows) < n:
+        act = np.clip(juggler.predict(obs)[0] + sigma * rng.standard_normal(3), -1, 1).astype(np.float32)
+        nxt, rew, term, trunc, _ = env.step(act)
+        rows.append((obs, act, nxt, float(rew), bool(term)))
+        obs = nxt
+        if term or trunc:
+            obs, _ = env.reset()
+            sigma = float(rng.choice([0.05, 0.2, 0.5]))
+    env.close()
+    o, a, x, r, t = (torch.as_tensor(np.array(c)) for c in zip(*rows, strict=True))
+    return Transitions(o.double(), a.double(), x.double(), r.double(), t)
+
+
+def _accuracy(opts: Opts, settings: dict[str, Any]) -> list[Row]:
+    import torch
+
+    from mbrl_agents.agents.forward_models import ensemble_config, ensemble_model
+    from mbrl_agents.models.data import Transitions
+
+    n = 600 if opts.quick else 3000
+    data = juggling_transitions(n, seed=3)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(0))
+    tr, te = perm[: int(0.8 * n)], perm[int(0.8 * n):]
+    train = Transitions(data.obs[tr], data.act[tr], data.next_obs[tr], data.reward[tr], data.terminated[tr])
+    delta = data.next_obs - data.obs
+    spread = delta.std(0).clamp_min(1e-9)
+    x, u, x1 = data.obs[te], data.act[te], data.next_obs[te]
+    contact = (delta[te, 5] + 9.81 * 0.02).abs() > 0.05
+    ens = {**settings["ensemble"], "epochs": 5 if opts.quick else settings["ensemble"].get("epochs", 200)}
+    rows: list[Row] = []
+    for structure in (None, "ball_paddle"):
+        model = ensemble_model(21, 3, ensemble_config(ens, 0, "cpu"), structure)
+        t0 = time.perf_counter()
+        model.fit(train)
+        fit_s = time.perf_counter() - t0
+        with torch.no_grad():
+            err = (model.predict(x.float(), u.float())[0].double() - x1) / spread
+        parts = {"ball_pos": slice(0, 3), "ball_vel": slice(3, 6), "arm": slice(9, 21)}
+        errors = {f"{name}_{where}": _rmse(err, mask, dims) for name, dims in parts.items()
+                  for where, mask in (("flight", ~contact), ("contact", contact))}
+        rows.append({"part": "accuracy", "model": structure or "plain", "env": f"{ENV} (opspace_acc juggler)",
+                     "N": n, "contact_rows": int(contact.sum()), "fit_s": fit_s, **errors,
+                     "load_1min": os.getloadavg()[0]})
+    return rows
+
+
+def _rmse(err: Any, rows: Any, dims: slice) -> float:
+    """RMSE of ``err[rows][:, dims]`` (NaN for no rows)."""
+    e = err[rows][:, dims]
+    return float(e.square().mean().sqrt()) if e.numel() else float("nan")
+
+
+def _decisions(env_id: str, env_kwargs: dict[str, Any], settings: dict[str, Any], steps: int,
+               quick: bool) -> list[float]:
+    import gymnasium as gym
+    import numpy as np
+
+    from mbrl_agents.agents import PETS
+
+    kw = {k: v for k, v in settings.items() if not k.startswith("_")}
+    kw["ensemble"] = {**kw.get("ensemble", {}), "epochs": 2 if quick else 30}
+    kw.update(learning_starts=300, refit_every=10**6)
+    agent = PETS(gym.make(env_id, **env_kwargs), seed=0, **kw)
+    agent.learn(301)  # 300 random steps, then the fit
+    env = gym.make(env_id, **env_kwargs)
+    obs, _ = env.reset(seed=1)
+    times, start = [], True
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        action, _ = agent.predict(obs[None], episode_start=np.array([start]))
+        times.append(1e3 * (time.perf_counter() - t0))
+        obs, _, term, trunc, _ = env.step(action[0])
+        start = bool(term or trunc)
+        if start:
+            obs, _ = env.reset()
+    env.close()
+    return times[2:]
+
+
+def bench_ball_paddle_agents(opts: Opts) -> list[Row]:
+    """The rows described in the module docstring."""
+    import numpy as np
+
+    from mbrl_agents.agents.forward_models import ensemble_config, ensemble_model
+    from mbrl_agents.algos import default_hyperparams, get_algo
+    from mbrl_agents.models.data import Transitions
+
+    pets = get_algo("pets")
+    settings = default_hyperparams(pets, ENV, {"action_mode": MODE})
+    pendulum = default_hyperparams(pets, "Pendulum-v1")
+    if opts.quick:
+        settings = {**settings, "population": 20, "horizon": 8}
+        pendulum = {**pendulum, "population": 20, "horizon": 8}
+    rows = _accuracy(opts, settings)
+    steps = 6 if opts.quick else 30
+    pend = statistics.median(_decisions("Pendulum-v1", {}, pendulum, steps, opts.quick))
+    rows.append({"part": "decision", "model": "plain", "env": "Pendulum-v1",
+                 "population": pendulum["population"], "horizon": pendulum["horizon"], "median_ms": pend,
+                 "ratio_vs_pendulum": 1.0,
+                 "load_1min": os.getloadavg()[0]})
+    for structure in (None, "ball_paddle"):
+        times = _decisions(ENV, {"action_mode": MODE}, {**settings, "structure": structure}, steps,
+                           opts.quick)
+        med = statistics.median(times)
+        rows.append({"part": "decision", "model": structure or "plain", "env": f"{ENV}@action_mode={MODE}",
+                     "population": settings["population"], "horizon": settings["horizon"], "median_ms": med,
+                     "p90_ms": float(np.percentile(times, 90)), "ratio_vs_pendulum": med / pend,
+                     "target": f"<= {DECISION_RATIO_TARGET:.2f}x Pendulum-v1",
+                     "meets_target": med / pend <= DECISION_RATIO_TARGET, "load_1min": os.getloadavg()[0]})
+
+    n = 400 if opts.quick else 5000
+    data = juggling_transitions(int(1.1 * n), seed=4)
+    first = Transitions(data.obs[:n], data.act[:n], data.next_obs[:n], data.reward[:n], data.terminated[:n])
+    ens = {**settings["ensemble"], **({"epochs": 3} if opts.quick else {})}
+    model = ensemble_model(21, 3, ensemble_config(ens, 0, "cpu"), "ball_paddle")
+    t0 = time.perf_counter()
+    model.fit(first)
+    cold = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    model.fit(data)
+    warm = time.perf_counter() - t0
+    rows.append({"part": "refit (structured: arm ensemble + ball identification)", "model": "ball_paddle",
+                 "env": ENV, "N": n, "cold_s": cold, "warm_s": warm, "target": f"<= {REFIT_TARGET_S} s",
+                 "meets_target": warm <= REFIT_TARGET_S, "load_1min": os.getloadavg()[0]})
+    return rows
