@@ -168,10 +168,10 @@ def test_pets_with_the_structure_learns_saves_and_loads(tmp_path: object) -> Non
     from mbrl_agents.agents import PETS
 
     agent = PETS(ENV_ID, structure="ball_paddle", horizon=4, population=16, iterations=1, particles=2,
-                 ensemble={"members": 2, "hidden": (16,), "epochs": 2}, learning_starts=30, refit_every=30,
+                 ensemble={"members": 2, "hidden": (16,), "epochs": 2}, learning_starts=20, refit_every=30,
                  seed=0)
     agent.learn(40)
-    assert isinstance(agent.policy.world_model.model, StructuredModel)
+    assert isinstance(agent.policy.world_model.model, StructuredModel) and agent.policy.ready  # fitted at 30
     obs = agent.get_env().reset()  # type: ignore[union-attr]
     act, _ = agent.predict(obs, deterministic=True)
     path = f"{tmp_path}/pets_structured.zip"
@@ -198,3 +198,17 @@ def test_mbpo_branches_on_the_structured_model(tmp_path: object) -> None:
     path = f"{tmp_path}/mbpo_structured.zip"
     agent.save(path)
     assert isinstance(MBPO.load(path).world_model.model, StructuredModel)
+
+
+def test_ilqr_plans_on_the_structured_model() -> None:
+    from mbrl_agents.agents import ILQR
+
+    agent = ILQR(ENV_ID, structure="ball_paddle", horizon=4, max_iterations=1, multi_start=1,
+                 ensemble={"members": 2, "hidden": (16,), "epochs": 2}, learning_starts=20, refit_every=30,
+                 seed=0)
+    agent.learn(40)
+    assert isinstance(agent.policy.world_model.model, StructuredModel) and agent.policy.ready  # fitted at 30
+    act, _ = agent.predict(agent.get_env().reset(), deterministic=True)  # type: ignore[union-attr]
+    assert act.shape == (1, 3) and np.isfinite(act).all()
+    with pytest.raises(ValueError, match="a structure completes an ensemble"):
+        ILQR(ENV_ID, structure="ball_paddle", model="gp")

@@ -112,3 +112,31 @@ def test_off_policy_checkpoints_wait_for_an_episode_boundary(tmp_path: Path) -> 
     load_checkpoint(folder, fresh, fresh_eval, [])  # raises if the replayed reset disagrees
     last = np.load(folder / "buffers.npz")["last_obs"]
     assert np.abs(last).max() <= 0.01 + 1e-12  # InvertedPendulum's reset noise: a reset observation
+
+
+def test_model_based_runs_checkpoint_at_episode_ends_between_refits(tmp_path: Path) -> None:
+    """A planner agent refits every ``refit_every`` steps, but its rollouts are single steps: a
+    checkpoint waits for the next episode end, not for an episode end that falls on a refit."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from mbrl_agents.agents import PETS
+    from mbrl_agents.checkpoint import CheckpointOnRollout, RecordResetRNG
+
+    env = make_vec_env("InvertedPendulum-v5", n_envs=1, seed=0, wrapper_class=RecordResetRNG)
+    eval_env = make_vec_env("InvertedPendulum-v5", n_envs=1, seed=99)
+    agent = PETS(env, seed=0, horizon=3, population=12, iterations=1, particles=1,
+                 planner_config={"num_elites": 3}, ensemble={"members": 2, "hidden": (8,), "epochs": 1},
+                 learning_starts=40, refit_every=1000)
+    saves: list[int] = []
+
+    class Spy(CheckpointOnRollout):
+        def _on_rollout_start(self) -> None:
+            before = self.saved
+            super()._on_rollout_start()
+            if self.saved > before:
+                saves.append(self.model.num_timesteps)
+
+    agent.learn(120, callback=Spy(tmp_path / "ckpt", 30, eval_env, []))
+    # every save is at an episode boundary, long before the first refit at step 1000
+    assert len(saves) >= 2 and all(s < 120 for s in saves), saves
+    assert agent.refit_slot == 0 and not agent.policy.ready  # no refit yet: random actions throughout

@@ -10,7 +10,10 @@ progress bar, TensorBoard logger, ``reset_num_timesteps``), ``predict``, the rep
   ones) and a planner; its action is a plan. :class:`MPCPolicy` plans through the one
   receding-horizon layer, :class:`~mbrl_agents.control.mpc.MPC`;
 - ``train`` refits the model on everything in the replay buffer (every ``refit_every`` env
-  steps, after ``learning_starts`` uniform-random steps) and logs ``model/...``;
+  steps, after ``learning_starts`` uniform-random steps) and logs ``model/...``. SB3 collects
+  one env step per rollout and calls ``train`` after each; the refit schedule lives in ``train``,
+  so that a rollout starts at every episode boundary (where checkpoints are taken) and
+  ``learn(n)`` stops at ``n``;
 - every planned action logs ``plan/decision_ms``, ``plan/iterations``, ``plan/predicted_return``.
 
 Reward becomes cost in exactly one place, :meth:`WorldModel.cost
@@ -47,7 +50,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, RolloutReturn, TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.common.vec_env import VecEnv
 from torch import Tensor, nn
 
@@ -590,12 +593,15 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
         super().__init__(
             policy_class, env,  # type: ignore[arg-type]
             learning_rate=0.0, buffer_size=buffer_size, learning_starts=learning_starts, batch_size=256,
-            train_freq=(int(refit_every), "step"), gradient_steps=1,
+            train_freq=(1, "step"), gradient_steps=1,
             policy_kwargs=plain(policy_kwargs or {}), tensorboard_log=tensorboard_log,
             verbose=verbose, device=device, support_multi_env=True, seed=seed, sde_support=False,
             supported_action_spaces=(spaces.Box,),
         )
         self.refit_every = int(refit_every)
+        #: the refit slot (vec-env steps // refit_every) of the last fit; fits start in the first
+        #: slot past learning_starts, as SB3 with train_freq = refit_every would have it
+        self.refit_slot = int(learning_starts) // self.refit_every
         self.threads = threads
         resolve_threads(threads, self.device)  # fail early on a bad value
         self.agent_class = type(self).__name__
@@ -623,7 +629,7 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
             env_kwargs=self.env_kwargs, seed=self.seed, device=self.device, reward_fn=self.reward_fn,
             termination_fn=self.termination_fn, **kwargs)
         self.policy = self.policy.to(self.device)
-        self.train_freq = (self.refit_every, "step")
+        self.train_freq = (1, "step")
         self._convert_train_freq()
 
     # ------------------------------------------------------------------ the loop
@@ -640,24 +646,18 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
         scaled = self.policy.scale_action(unscaled)
         return self.policy.unscale_action(scaled), scaled
 
-    def collect_rollouts(self, env: VecEnv, callback: Any, train_freq: TrainFreq, replay_buffer: ReplayBuffer,
-                         action_noise: Any = None, learning_starts: int = 0,
-                         log_interval: int | None = None) -> RolloutReturn:
-        """SB3's collection of ``train_freq`` steps, cut to the steps ``learn`` has left: SB3 would
-        collect a whole refit interval, so that ``learn(n)`` overshot ``n`` by up to ``refit_every``."""
-        left = math.ceil((self._total_timesteps - self.num_timesteps) / env.num_envs)
-        if train_freq.unit == TrainFrequencyUnit.STEP and 0 < left < train_freq.frequency:
-            train_freq = TrainFreq(left, train_freq.unit)
-        return super().collect_rollouts(env, callback, train_freq, replay_buffer, action_noise,
-                                        learning_starts, log_interval)
-
     def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any,
                           reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         self._last_episode_starts = np.asarray(dones, dtype=bool).copy()
 
     def train(self, gradient_steps: int, batch_size: int) -> None:
-        """Refits the model on every transition in the replay buffer and logs ``model/...``."""
+        """Refits the model on every transition in the replay buffer and logs ``model/...``, when
+        the env steps have entered a new refit slot (every ``refit_every`` steps)."""
+        slot = (self.num_timesteps // max(self.n_envs, 1)) // self.refit_every
+        if slot <= getattr(self, "refit_slot", -1):
+            return
+        self.refit_slot = slot
         assert self.replay_buffer is not None
         assert isinstance(self.action_space, spaces.Box)
         data = buffer_transitions(self.replay_buffer, self.action_space)

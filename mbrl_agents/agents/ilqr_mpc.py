@@ -28,7 +28,12 @@ import torch
 from torch import Tensor
 
 from mbrl_agents.agents.base import ModelBasedAlgorithm, MPCPolicy
-from mbrl_agents.agents.forward_models import build_forward_model, ensemble_overrides
+from mbrl_agents.agents.forward_models import (
+    build_forward_model,
+    ensemble_config,
+    ensemble_model,
+    ensemble_overrides,
+)
 from mbrl_agents.configs import build_config
 from mbrl_agents.control import ILQRConfig, ilqr
 from mbrl_agents.control.mpc import MPC, MPCConfig
@@ -86,10 +91,13 @@ class ILQRPolicy(MPCPolicy):
             built by :func:`~mbrl_agents.agents.forward_models.build_forward_model`.
         ensemble: :class:`~mbrl_agents.models.ensemble.EnsembleConfig` overrides for ``model="ensemble"``.
         gp: :class:`~mbrl_agents.models.gp.GPConfig` overrides for ``model="gp"``.
+        structure: with ``model="ensemble"``, a registered
+            :mod:`~mbrl_agents.models.structured` structure the ensemble completes (its mean is
+            differentiated by autograd, contacts included), or None.
 
     Raises:
-        ValueError: for an unknown model or iLQR setting, or ``multi_start`` /
-            ``multi_start_iterations`` below 1.
+        ValueError: for an unknown model or iLQR setting, ``multi_start`` /
+            ``multi_start_iterations`` below 1, or a structure with ``model="gp"``.
     """
 
     #: a refit keeps the old plan as one start of the next (multi-start) solve
@@ -98,9 +106,13 @@ class ILQRPolicy(MPCPolicy):
     def __init__(self, *args: Any, replan_every: int = 1, ilqr_config: dict[str, Any] | None = None,
                  multi_start: int = 6, multi_start_iterations: int = 3, real_time: bool = False,
                  model: str = "ensemble", ensemble: dict[str, Any] | None = None,
-                 gp: dict[str, Any] | None = None, **kwargs: Any) -> None:
+                 gp: dict[str, Any] | None = None, structure: str | None = None,
+                 **kwargs: Any) -> None:
         if model not in MODELS:
             raise ValueError(f"unknown model {model!r}; valid: {', '.join(MODELS)}")
+        if structure and model != "ensemble":
+            raise ValueError(f"a structure completes an ensemble, not model={model!r}")
+        self.structure = structure or None
         if int(multi_start) < 1 or int(multi_start_iterations) < 1:
             raise ValueError(f"need multi_start >= 1 and multi_start_iterations >= 1, got {multi_start}, "
                              f"{multi_start_iterations}")
@@ -119,6 +131,9 @@ class ILQRPolicy(MPCPolicy):
         self.mid = (0.5 * (self.u_low + self.u_high)).to(self.device)  # (m,) centre of the action box
 
     def _build_model(self) -> Any:
+        if self.structure:
+            config = ensemble_config(self.model_overrides, self.seed_value, self.device)
+            return ensemble_model(self.obs_dim, self.act_dim, config, self.structure)
         return build_forward_model(self.model_kind, self.obs_dim, self.act_dim, self.model_overrides,
                                    self.seed_value, self.device)
 
@@ -215,6 +230,7 @@ class ILQR(ModelBasedAlgorithm):
         ensemble: :class:`~mbrl_agents.models.ensemble.EnsembleConfig` or a dict of overrides of
             :data:`~mbrl_agents.agents.forward_models.DEFAULT_ENSEMBLE`.
         gp: :class:`~mbrl_agents.models.gp.GPConfig` settings for ``model="gp"``.
+        structure: known physics for part of the state (e.g. ``"ball_paddle"``), with the ensemble.
         ilqr_config: further :class:`~mbrl_agents.control.ILQRConfig` settings.
         learning_starts: uniform-random steps before the first fit.
         refit_every: refit the model every this many env steps.
@@ -229,7 +245,7 @@ class ILQR(ModelBasedAlgorithm):
     def __init__(self, env: Any, horizon: int = 30, replan_every: int = 1, max_iterations: int = 5,
                  multi_start: int = 6, multi_start_iterations: int = 3, real_time: bool = False,
                  model: str = "ensemble", ensemble: EnsembleConfig | dict[str, Any] | None = None,
-                 gp: dict[str, Any] | None = None,
+                 gp: dict[str, Any] | None = None, structure: str | None = None,
                  ilqr_config: dict[str, Any] | None = None, learning_starts: int = 200,
                  refit_every: int = 50, reward: dict[str, Any] | None = None,
                  buffer_size: int = 1_000_000, tensorboard_log: str | None = None, verbose: int = 0,
@@ -239,7 +255,7 @@ class ILQR(ModelBasedAlgorithm):
                          "multi_start": int(multi_start),
                          "multi_start_iterations": int(multi_start_iterations),
                          "real_time": bool(real_time),
-                         "gp": dict(gp or {}),
+                         "gp": dict(gp or {}), "structure": structure,
                          "ilqr_config": {"max_iterations": int(max_iterations), **(ilqr_config or {})},
                          "ensemble": ensemble_overrides(ensemble), "reward": dict(reward or {})}
         super().__init__(env, policy_kwargs=policy_kwargs, learning_starts=learning_starts,
