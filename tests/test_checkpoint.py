@@ -81,6 +81,20 @@ def test_resume_needs_a_checkpoint_dir() -> None:
         TrainConfig(algo="pets", env="Pendulum-v1", checkpoint_dir="x", checkpoint_freq=0)
 
 
+def _spy(saves: list[int]) -> type:
+    """A :class:`CheckpointOnRollout` that appends ``num_timesteps`` to ``saves`` at each save."""
+    from mbrl_agents.checkpoint import CheckpointOnRollout
+
+    class Spy(CheckpointOnRollout):
+        def _on_rollout_start(self) -> None:
+            before = self.saved
+            super()._on_rollout_start()
+            if self.saved > before:
+                saves.append(self.model.num_timesteps)
+
+    return Spy
+
+
 def test_off_policy_checkpoints_wait_for_an_episode_boundary(tmp_path: Path) -> None:
     """SB3's SAC never updates ``_last_episode_starts``: the envs themselves say when an episode
     starts, so a checkpoint of a run with episodes of every length still resumes."""
@@ -88,7 +102,7 @@ def test_off_policy_checkpoints_wait_for_an_episode_boundary(tmp_path: Path) -> 
     from stable_baselines3 import SAC
     from stable_baselines3.common.env_util import make_vec_env
 
-    from mbrl_agents.checkpoint import CheckpointOnRollout, RecordResetRNG, load_checkpoint
+    from mbrl_agents.checkpoint import RecordResetRNG, load_checkpoint
 
     def build() -> tuple[SAC, object]:
         env = make_vec_env("InvertedPendulum-v5", n_envs=1, seed=0, wrapper_class=RecordResetRNG)
@@ -98,15 +112,7 @@ def test_off_policy_checkpoints_wait_for_an_episode_boundary(tmp_path: Path) -> 
     model, eval_env = build()
     folder = tmp_path / "ckpt"
     saves: list[int] = []
-
-    class Spy(CheckpointOnRollout):
-        def _on_rollout_start(self) -> None:
-            before = self.saved
-            super()._on_rollout_start()
-            if self.saved > before:
-                saves.append(self.model.num_timesteps)
-
-    model.learn(300, callback=Spy(folder, 7, eval_env, []))  # 7: rarely a multiple of an episode
+    model.learn(300, callback=_spy(saves)(folder, 7, eval_env, []))  # 7: rarely a multiple of an episode
     assert saves, "no checkpoint was written"
     fresh, fresh_eval = build()
     load_checkpoint(folder, fresh, fresh_eval, [])  # raises if the replayed reset disagrees
@@ -120,7 +126,7 @@ def test_model_based_runs_checkpoint_at_episode_ends_between_refits(tmp_path: Pa
     from stable_baselines3.common.env_util import make_vec_env
 
     from mbrl_agents.agents import PETS
-    from mbrl_agents.checkpoint import CheckpointOnRollout, RecordResetRNG
+    from mbrl_agents.checkpoint import RecordResetRNG
 
     env = make_vec_env("InvertedPendulum-v5", n_envs=1, seed=0, wrapper_class=RecordResetRNG)
     eval_env = make_vec_env("InvertedPendulum-v5", n_envs=1, seed=99)
@@ -128,15 +134,7 @@ def test_model_based_runs_checkpoint_at_episode_ends_between_refits(tmp_path: Pa
                  planner_config={"num_elites": 3}, ensemble={"members": 2, "hidden": (8,), "epochs": 1},
                  learning_starts=40, refit_every=1000)
     saves: list[int] = []
-
-    class Spy(CheckpointOnRollout):
-        def _on_rollout_start(self) -> None:
-            before = self.saved
-            super()._on_rollout_start()
-            if self.saved > before:
-                saves.append(self.model.num_timesteps)
-
-    agent.learn(120, callback=Spy(tmp_path / "ckpt", 30, eval_env, []))
+    agent.learn(120, callback=_spy(saves)(tmp_path / "ckpt", 30, eval_env, []))
     # every save is at an episode boundary, long before the first refit at step 1000
     assert len(saves) >= 2 and all(s < 120 for s in saves), saves
     assert agent.refit_slot == 0 and not agent.policy.ready  # no refit yet: random actions throughout

@@ -21,7 +21,7 @@ import statistics
 import time
 from typing import Any
 
-from mbrl_agents.bench.harness import Opts, Row
+from mbrl_agents.bench.harness import Opts, Row, closed_loop_decision_ms
 
 REPORT_FIELDS = ("part", "model", "env", "population", "horizon", "median_ms", "p90_ms", "ratio_vs_pendulum",
                  "ball_vel_flight", "ball_vel_contact", "ball_pos_contact", "arm_flight", "N", "cold_s",
@@ -104,7 +104,6 @@ def _rmse(err: Any, rows: Any, dims: slice) -> float:
 def _decisions(env_id: str, env_kwargs: dict[str, Any], settings: dict[str, Any], steps: int,
                quick: bool) -> list[float]:
     import gymnasium as gym
-    import numpy as np
 
     from mbrl_agents.agents import PETS
 
@@ -113,19 +112,7 @@ def _decisions(env_id: str, env_kwargs: dict[str, Any], settings: dict[str, Any]
     kw.update(learning_starts=300, refit_every=10**6)
     agent = PETS(gym.make(env_id, **env_kwargs), seed=0, **kw)
     agent.learn(301)  # 300 random steps, then the fit
-    env = gym.make(env_id, **env_kwargs)
-    obs, _ = env.reset(seed=1)
-    times, start = [], True
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        action, _ = agent.predict(obs[None], episode_start=np.array([start]))
-        times.append(1e3 * (time.perf_counter() - t0))
-        obs, _, term, trunc, _ = env.step(action[0])
-        start = bool(term or trunc)
-        if start:
-            obs, _ = env.reset()
-    env.close()
-    return times[2:]
+    return closed_loop_decision_ms(agent, gym.make(env_id, **env_kwargs), steps)
 
 
 def bench_ball_paddle_agents(opts: Opts) -> list[Row]:

@@ -103,6 +103,25 @@ def median_time(fn: Callable[[], Any], repeats: int, warmup: bool = True) -> flo
     return statistics.median(times)
 
 
+def closed_loop_decision_ms(agent: Any, env: Any, steps: int, seed: int = 1) -> list[float]:
+    """Milliseconds of each of ``agent.predict``'s decisions over ``steps`` closed-loop steps of
+    ``env`` (reset on episode end, then closed), the first two (warm-up) left out."""
+    import numpy as np
+
+    obs, _ = env.reset(seed=seed)
+    times, start = [], True
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        action, _ = agent.predict(obs[None], episode_start=np.array([start]))
+        times.append(1e3 * (time.perf_counter() - t0))
+        obs, _, term, trunc, _ = env.step(action[0])
+        start = bool(term or trunc)
+        if start:
+            obs, _ = env.reset()
+    env.close()
+    return times[2:]
+
+
 def timed(fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
     """``(fn(*args), wall seconds)``."""
     start = time.perf_counter()

@@ -23,7 +23,7 @@ import statistics
 import time
 from typing import Any
 
-from mbrl_agents.bench.harness import Opts, Row
+from mbrl_agents.bench.harness import Opts, Row, closed_loop_decision_ms
 
 REPORT_FIELDS = ("part", "env", "reward", "termination", "population", "horizon", "median_ms", "p90_ms",
                  "ratio_vs_exact", "ratio_vs_pendulum", "N", "cold_s", "warm_s", "warm_s_per_1000",
@@ -58,7 +58,6 @@ def _random_transitions(env_id: str, n: int, seed: int) -> Any:
 
 def _decisions(env_id: str, learned: bool, steps: int, sizes: dict[str, Any], quick: bool) -> list[float]:
     import gymnasium as gym
-    import numpy as np
 
     from mbrl_agents.agents import PETS
     from mbrl_agents.models.reward import LearnedOutcome, RewardConfig
@@ -74,19 +73,7 @@ def _decisions(env_id: str, learned: bool, steps: int, sizes: dict[str, Any], qu
         wm.learned = LearnedOutcome(wm.obs_dim, wm.act_dim, RewardConfig(seed=0), wm.generator.device)
     agent.learn(400)
     agent.fit_model()
-    env = gym.make(env_id)
-    obs, _ = env.reset(seed=1)
-    times, start = [], True
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        action, _ = agent.predict(obs[None], episode_start=np.array([start]))
-        times.append(1e3 * (time.perf_counter() - t0))
-        obs, _, term, trunc, _ = env.step(action[0])
-        start = bool(term or trunc)
-        if start:
-            obs, _ = env.reset()
-    env.close()
-    return times[2:]
+    return closed_loop_decision_ms(agent, gym.make(env_id), steps)
 
 
 def bench_mujoco(opts: Opts) -> list[Row]:
