@@ -83,8 +83,8 @@ def main(argv: list[str] | None = None) -> None:
     frames = [np.concatenate((a, gap, b), axis=1) for a, b in zip(learned, scripted, strict=True)]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     imageio.mimsave(args.out, frames, duration=1000 / fps, loop=0)
-    record = {"agent": os.path.relpath(args.agent, ROOT), "algo": args.algo, "env": args.env,
-              "seed": args.seed,
+    record = {"agent": os.path.relpath(os.path.abspath(args.agent), ROOT), "algo": args.algo,
+              "env": args.env, "seed": args.seed,
               "num_timesteps": int(agent.num_timesteps), "learned": learned_stats, "scripted": scripted_stats,
               "gif": os.path.relpath(args.out, ROOT), "frames": len(frames), "fps": fps}
     args.out.with_suffix(".json").write_text(json.dumps(record, indent=2) + "\n")

@@ -288,6 +288,27 @@ def test_envs_without_a_known_reward_learn_one() -> None:
     assert agent.predict(agent.get_env().reset())[0].shape == (1, 1)
 
 
+@pytest.mark.parametrize("name", ["pets", "mbpo"])
+def test_known_rewards_can_be_learned_instead(name: str, tmp_path: Path) -> None:
+    from mbrl_agents.models.reward import known_transition_reward
+
+    env_id = "InvertedDoublePendulum-v5"
+    assert known_transition_reward(gym.make(env_id)) is not None  # the env has exact functions ...
+    kwargs = AGENTS["pets"][2] if name == "pets" else ALL_AGENTS["mbpo"][2]
+    agent = ALL_AGENTS[name][0](env_id, seed=0, reward={"use_known": False}, **kwargs)
+    wm = agent.policy.world_model if name == "pets" else agent.world_model
+    # ... that are left out: both learned
+    assert wm.transition_reward is None and wm.known_reward is None and wm.known_termination is None
+    assert wm.learned_reward is not None and wm.learn_termination
+    default = ALL_AGENTS[name][0](env_id, seed=0, **kwargs)
+    dwm = default.policy.world_model if name == "pets" else default.world_model
+    assert dwm.transition_reward is not None and dwm.known_termination is not None
+    agent.save(tmp_path / "agent.zip")  # the setting travels with the agent
+    loaded = type(agent).load(tmp_path / "agent.zip")
+    lwm = loaded.policy.world_model if name == "pets" else loaded.world_model
+    assert lwm.transition_reward is None and lwm.learned_reward is not None
+
+
 def test_early_terminations_are_learned_and_planned_with() -> None:
     env = gym.make("InvertedPendulum-v5")
     agent = PETS(env, seed=0, **{**AGENTS["pets"][2]})

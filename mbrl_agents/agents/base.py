@@ -157,7 +157,8 @@ def make_world_model(model: ForwardModel, obs_dim: int, act_dim: int, env_id: st
         act_dim: m.
         env_id: the env's Gymnasium id (None: learn reward and termination).
         env_kwargs: the env's constructor arguments (its reward may depend on them).
-        reward: :class:`~mbrl_agents.models.reward.RewardConfig` overrides for a learned reward.
+        reward: :class:`~mbrl_agents.models.reward.RewardConfig` overrides for a learned reward
+            (``use_known=False`` learns the reward and termination of an env that exports them).
         seed: seeds the learned models and the world model's generator.
         device: the learned parts' and the generator's device.
         reward_fn: a user's exact ``r(obs, action, next_obs)``; overrides the env's.
@@ -166,10 +167,10 @@ def make_world_model(model: ForwardModel, obs_dim: int, act_dim: int, env_id: st
     Raises:
         ValueError: for an unknown reward setting, or a function of the wrong output shape/dtype.
     """
-    known = env_functions(env_id, env_kwargs)
+    config = build_config(RewardConfig, {"seed": int(seed), **(reward or {})}, "reward")
+    known = env_functions(env_id, env_kwargs) if config.use_known else EnvFunctions()
     if known.note and reward_fn is None:
         LOG.info("%s: %s; learning the reward instead", env_id, known.note)
-    config = build_config(RewardConfig, {"seed": int(seed), **(reward or {})}, "reward")
     transition = reward_fn if reward_fn is not None else known.transition_reward
     return WorldModel(model, obs_dim, act_dim, reward=None if reward_fn is not None else known.reward,
                       transition_reward=transition,

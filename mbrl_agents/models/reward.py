@@ -76,6 +76,11 @@ def known_transition_reward(env: gym.Env) -> TaskFunctions | None:
 class RewardConfig:
     """Settings of :class:`LearnedOutcome` (the learned reward and termination)."""
 
+    use_known: bool = True
+    """Plan with the env's exact reward and termination where it exports them (False: learn both
+    even then, e.g. to report a task both ways; a user's ``reward_fn`` / ``termination_fn`` still
+    wins)."""
+
     hidden: tuple[int, ...] = (64,)
     """Hidden layer widths of the MLP. One layer of 64 costs a planner about a fifth of a 3 x 64
     ensemble member's step; the shaped rewards of the MuJoCo tasks are smooth in (x, u, x')."""
