@@ -1,5 +1,5 @@
-"""The ball of ``mbrl/BallPaddle-v0`` as known physics: flight, impacts on the paddle, and their
-identified restitution and friction -- the structure a learned arm model completes.
+"""The ball of ``mbrl/BallPaddle-v0`` as known physics: flight, contacts with the paddle, and their
+identified restitution, duration and friction -- the structure a learned arm model completes.
 
 The ensemble learns the arm (observation dims 9-20: the paddle top's position and velocity and the
 joints; a 2.7 g ball does not move a 3.9 kg arm) and :class:`BallPaddleStructure` predicts the ball
@@ -10,18 +10,22 @@ joints; a 2.7 g ball does not move a 3.9 kg arm) and :class:`BallPaddleStructure
   k (k + 1) / 2 z`` and ``v - k h g z``; the spin stays.
 - **The paddle within a step**: the cubic Hermite path between its position and velocity now and
   those the arm model predicts for the end of the step.
-- **Impact**: at the first physics step where the ball's underside reaches the paddle's top face
-  while over it (horizontally within :data:`~envs.ball_paddle.PADDLE_RADIUS`) and approaching it.
-  Relative to the paddle, the normal velocity reverses with restitution ``e``; an impulse along
-  the paddle removes the share ``kappa`` of the contact point's slip ``v_xy + (omega x (-R z))_xy``
-  (``kappa`` = 2/5 ends in rolling for a hollow sphere, whose ``I = 2/3 m R^2``), and its torque
-  changes the spin by ``3 / (2 R) (dv_y, -dv_x, 0)``. The ball restarts on the paddle surface and
-  flies for the rest of the step.
+- **Contact**: from where the ball's underside crosses the paddle's top face while over it
+  (horizontally within :data:`~envs.ball_paddle.PADDLE_RADIUS`; the crossing time interpolated
+  between physics steps), or from the start of a step that began inside a contact. The normal
+  motion relative to the paddle is a damped spring, ``delta = e^(-sigma t) (delta_0 cos w t +
+  B sin w t)`` with ``w = pi / contact_time`` and ``sigma = -ln(e) / contact_time`` (so a whole
+  contact reverses the approach speed with restitution ``e``), followed to its exit or to the end
+  of the step: a contact may straddle two steps, as MuJoCo's 6-7 ms ones often do. At the onset an
+  impulse along the paddle removes the share ``kappa`` of the contact point's slip ``v_xy + (omega
+  x (-R z))_xy`` (``kappa`` = 2/5 ends in rolling for a hollow sphere, whose ``I = 2/3 m R^2``),
+  and its torque changes the spin by ``3 / (2 R) (dv_y, -dv_x, 0)``. After the exit the ball flies
+  for the rest of the step.
 
-MuJoCo has no restitution coefficient (the bounce is a spring-damper over 6-7 ms, and the paddle
-gives way a little), so :meth:`BallPaddleStructure.fit` identifies ``e`` and ``kappa`` by least
-squares on the impacts in the data (given the true paddle motion), and the residual spread of the
-ball dims in flight and at impacts becomes the structure's noise.
+MuJoCo has no restitution coefficient (the bounce is the contact pair's spring-damper, and the
+paddle gives way a little), so :meth:`BallPaddleStructure.fit` identifies ``e``, the contact time
+and ``kappa`` by least squares on the contacts in the data (given the true paddle motion), and the
+residual spread of the ball dims in flight and at contacts becomes the structure's noise.
 """
 
 from __future__ import annotations
@@ -37,9 +41,10 @@ from mbrl_agents.models.data import Transitions
 
 #: Physics step of the env (s).
 PHYSICS_STEP = 0.001
-#: What the structure assumes before it has seen this many impacts.
+#: The structure keeps its parameters until it has seen this many contacts.
 MIN_CONTACTS = 5
-#: Grids searched for the restitution and the removed share of slip.
+#: Grids (start, end, points) searched for the restitution, the contact time (s) and the removed
+#: share of slip.
 RESTITUTION_GRID = (0.5, 1.0, 51)
 CONTACT_TIME_GRID = (0.003, 0.010, 15)
 SLIP_GRID = (0.0, 1.0, 51)
@@ -51,7 +56,7 @@ SLIP_GRID = (0.0, 1.0, 51)
 NEAR_GAP = 0.01
 #: Floor of the noise standard deviations.
 MIN_NOISE = 1e-6
-#: The noise of an impact before any was seen: 5 mm, 0.2 m/s, 5 rad/s per dim.
+#: The noise of a contact before any was seen: 5 mm, 0.2 m/s, 5 rad/s per dim.
 UNSEEN_CONTACT_NOISE = torch.tensor([0.005] * 3 + [0.2] * 3 + [5.0] * 3, dtype=torch.float64)
 
 
@@ -144,12 +149,12 @@ class BallPaddleStructure:
 
     def complete(self, x: Tensor, u: Tensor, learned_next: Tensor) -> tuple[Tensor, Tensor]:
         """The next observation ``(..., 21)`` from the arm's next dims 9-20, and the ball's noise."""
-        ball, impact = self.ball_next(x, learned_next[..., 0:6])
+        ball, touch = self.ball_next(x, learned_next[..., 0:6])
         key = (ball.dtype, ball.device)
         if key not in self._noise:
             self._noise[key] = (self.noise_flight.to(ball), self.noise_contact.to(ball))
         flight, contact = self._noise[key]
-        std = torch.where(impact[..., None], contact, flight)
+        std = torch.where(touch[..., None], contact, flight)
         return (torch.cat((ball, learned_next), dim=-1),
                 torch.cat((std, torch.zeros_like(learned_next)), dim=-1))
 
@@ -211,7 +216,7 @@ class BallPaddleStructure:
         return metrics
 
     def state_dict(self) -> dict[str, Any]:
-        """``e``, ``kappa``, the noise and the number of impacts seen."""
+        """``e``, the contact time, ``kappa``, the noise and the number of contacts seen."""
         return {"restitution": self.restitution, "contact_time": self.contact_time,
                 "slip_removed": self.slip_removed,
                 "noise_flight": self.noise_flight.clone(), "noise_contact": self.noise_contact.clone(),
