@@ -119,13 +119,8 @@ class BallPaddleStructure:
         if any(isinstance(v, Tensor) for v in (e, tc, kappa)):  # a grid of parameters: every row
             return self._step(x, paddle_next, e, tc, kappa)
         # the planners' case: only rows whose ball comes near the paddle need the contact model
-        S, h, g = FRAME_SKIP, PHYSICS_STEP, GRAVITY
-        T = S * h
-        pb, vb = x[..., 0:3], x[..., 3:6]
-        drop_z = torch.zeros_like(pb[..., :1]).expand(pb.shape).clone()
-        drop_z[..., 2] = g * h * h * S * (S + 1) / 2
-        free = torch.cat((pb + T * vb - drop_z, vb - (drop_z / (h * (S + 1) / 2)), x[..., 6:9]), dim=-1)
-        gap0 = pb[..., 2] - BALL_RADIUS - x[..., 11]
+        free = _free_flight(x, FRAME_SKIP, PHYSICS_STEP, GRAVITY)
+        gap0 = x[..., 2] - BALL_RADIUS - x[..., 11]
         gap1 = free[..., 2] - BALL_RADIUS - paddle_next[..., 2]
         # (a ball already below the paddle has ended the episode: it only falls on)
         near = (torch.minimum(gap0, gap1) < NEAR_GAP) & (gap0 > -(FALL_DEPTH + 2 * BALL_RADIUS))
@@ -234,6 +229,17 @@ class BallPaddleStructure:
 
 
 
+def _free_flight(x: Tensor, S: int, h: float, g: float) -> Tensor:
+    """The ball ``(..., 9)`` after ``S`` physics steps of ``h`` s of MuJoCo's semi-implicit Euler
+    under gravity ``g`` without a contact: ``p + S h v - g h^2 S (S + 1) / 2 z``, ``v - S h g z``,
+    the spin unchanged (scriptable: :func:`_contact_step` calls it)."""
+    ball = x[..., 0:9].clone()
+    ball[..., 0:3] += S * h * x[..., 3:6]
+    ball[..., 2] -= g * h * h * S * (S + 1) / 2
+    ball[..., 5] -= g * S * h
+    return ball
+
+
 def _contact_step(x: Tensor, paddle_next: Tensor, e: Tensor, tc: Tensor, kappa: Tensor, t: Tensor,
                   powers: Tensor, drop: Tensor, S: int, h: float, g: float, R: float,
                   radius: float) -> tuple[Tensor, Tensor]:
@@ -307,11 +313,7 @@ def _contact_step(x: Tensor, paddle_next: Tensor, e: Tensor, tc: Tensor, kappa: 
     end_z = qp[..., 2] + R + delta_end + rest * out_vz - 0.5 * g * rest * rest
     end_xy = pb[..., :2] + t_in[..., None] * vb[..., :2] + (T - t_in)[..., None] * vxy
     bounced = torch.cat((end_xy, end_z[..., None], vxy, (out_vz - g * rest)[..., None], new_w), dim=-1)
-    free = torch.cat((pb, vb, wb), dim=-1).clone()
-    free[..., 0:3] += T * vb
-    free[..., 2] -= g * h * h * S * (S + 1) / 2
-    free[..., 5] -= g * T
-    return torch.where(touch[..., None], bounced, free), touch
+    return torch.where(touch[..., None], bounced, _free_flight(x, S, h, g)), touch
 
 
 _SCRIPTED: list[Any] = []

@@ -288,6 +288,11 @@ class _MetricsEvalCallback(EvalCallback):
         self._episode_info = _EpisodeInfo(episode_metric_keys(self.eval_env))
         self.evaluations_metrics: list[dict[str, Any]] = []
 
+    @property
+    def metric_keys(self) -> tuple[str, ...]:
+        """The env's per-episode ``info`` counts that the evaluations report."""
+        return self._episode_info.keys
+
     def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
         super()._log_success_callback(locals_, globals_)
         before = {k: len(v) for k, v in self._episode_info.values.items()}
@@ -380,7 +385,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
                             **_evaluate(model, run.eval_env, config.eval_episodes)})
             if run.total_timesteps > 0:
                 model.logger.record("eval/mean_reward", records[-1]["return_mean"])
-                for key in eval_cb._episode_info.keys:
+                for key in eval_cb.metric_keys:
                     if f"{key}_mean" in records[-1]:
                         model.logger.record(f"eval/{key}", records[-1][f"{key}_mean"])
                 model.logger.dump(model.num_timesteps)
@@ -401,7 +406,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
         "final_return_mean": records[-1]["return_mean"],
         "final_return_std": records[-1]["return_std"],
         **{f"final_{key}_mean": records[-1][f"{key}_mean"]
-           for key in eval_cb._episode_info.keys if f"{key}_mean" in records[-1]},
+           for key in eval_cb.metric_keys if f"{key}_mean" in records[-1]},
     }
     extras = getattr(model, "summary_extras", None)
     if callable(extras):  # an agent's own per-run records (PILCO: predicted vs realised cost per episode)

@@ -24,6 +24,17 @@ class DataError(ValueError):
     """Transition data that cannot be fitted on (non-finite values, bad shapes, too little)."""
 
 
+def warm_refit(warm_start: bool, fitted: bool, n: int, cold_n: int, growth: float,
+               warm_after: int = 0) -> bool:
+    """Whether a refit on ``n`` transitions continues the last fit (else it starts from scratch).
+
+    The schedule the ensemble and the learned reward share: warm once a model is fitted and the
+    data hold ``warm_after`` transitions, until they have grown by ``growth`` since the last fit
+    from scratch (on ``cold_n``), so that fits from scratch fall at geometrically spaced sizes.
+    """
+    return warm_start and fitted and n >= warm_after and n < growth * cold_n
+
+
 @dataclass(frozen=True)
 class Transitions:
     """A batch of transitions; construction checks shapes and finiteness, naming the column."""

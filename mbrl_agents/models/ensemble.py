@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mbrl_agents.models.base import IOTransform
-from mbrl_agents.models.data import DataError, Transitions
+from mbrl_agents.models.data import DataError, Transitions, warm_refit
 
 Propagation = Literal["ts1", "tsinf", "mean"]
 PROPAGATIONS: tuple[str, ...] = ("ts1", "tsinf", "mean")
@@ -391,8 +391,8 @@ class GaussianEnsemble:
                 for a held-out split (at least one held-out and two training transitions).
         """
         c = self.config
-        warm = (c.warm_start and self.fitted and len(data) >= c.warm_after
-                and len(data) < c.cold_refit_growth * self._cold_n)
+        warm = warm_refit(c.warm_start, self.fitted, len(data), self._cold_n, c.cold_refit_growth,
+                          c.warm_after)
         if not warm:
             self._cold_n = len(data)
         d64, train, held, g = self._split(data, refit_transform=not warm)

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mbrl_agents.models.base import IOTransform
-from mbrl_agents.models.data import DataError, Transitions
+from mbrl_agents.models.data import DataError, Transitions, warm_refit
 
 if TYPE_CHECKING:  # models load no Gymnasium: an env is only passed in
     import gymnasium as gym
@@ -209,8 +209,8 @@ class LearnedOutcome:
         terminates = bool(d.terminated.any())
         # warm: continue in the normalisation the weights were trained in (and with the heads they
         # had: the first terminal transition changes the loss, so it starts over too)
-        warm = (cfg.warm_start and self.fits > 0 and terminates == self.terminates
-                and len(d) < cfg.cold_refit_growth * self.cold_n)
+        warm = (warm_refit(cfg.warm_start, self.fits > 0, len(d), self.cold_n, cfg.cold_refit_growth)
+                and terminates == self.terminates)
         self.terminates = terminates
         if not warm:
             self.cold_n = len(d)
