@@ -6,8 +6,9 @@ only when every training env has just begun an episode, at least ``freq`` env st
 one. It holds
 
 - ``agent.zip``: the algorithm, saved by its own ``save`` (our agents' never unpickle on load);
-- ``buffers.npz``: the replay buffer's arrays and position (and MBPO's model buffer), the last
-  observations -- plain arrays, no pickle;
+- ``buffers.npz``: the replay buffer's filled rows and position (and MBPO's model buffer), the last
+  observations -- plain arrays, no pickle (a few MB for thousands of transitions, not the whole
+  preallocated capacity);
 - ``state.json``: the step count, every random generator the run draws from (Python's, NumPy's
   global one, torch's, the action space's, each env's as it was just before its last reset, the
   evaluation env's), the callbacks' counters and evaluation history, and SB3's episode buffer.
@@ -99,18 +100,27 @@ def _dummy(venv: VecEnv) -> DummyVecEnv:
 
 
 def _save_buffer(arrays: dict[str, np.ndarray], prefix: str, buffer: ReplayBuffer) -> None:
+    # only the filled rows: SB3 preallocates the whole capacity (1e6 rows by default), which made a
+    # BallPaddle checkpoint at 4,722 steps 360 MB
+    filled = buffer.buffer_size if buffer.full else buffer.pos
     for name in _BUFFER_FIELDS:
         value = getattr(buffer, name, None)
         if isinstance(value, np.ndarray):
-            arrays[f"{prefix}{name}"] = value
+            arrays[f"{prefix}{name}"] = value[:filled]
     arrays[f"{prefix}pos_full"] = np.array([buffer.pos, int(buffer.full)])
 
 
 def _load_buffer(arrays: Any, prefix: str, buffer: ReplayBuffer) -> None:
     for name in _BUFFER_FIELDS:
         key = f"{prefix}{name}"
-        if key in arrays:
-            setattr(buffer, name, arrays[key].copy())
+        if key not in arrays:
+            continue
+        saved, target = arrays[key], getattr(buffer, name, None)
+        if (isinstance(target, np.ndarray) and target.shape[1:] == saved.shape[1:]
+                and len(saved) <= len(target)):
+            target[:len(saved)] = saved  # the filled rows into the preallocated buffer
+        else:
+            setattr(buffer, name, saved.copy())
     pos, full = arrays[f"{prefix}pos_full"]
     buffer.pos, buffer.full = int(pos), bool(full)
 

@@ -138,3 +138,30 @@ def test_model_based_runs_checkpoint_at_episode_ends_between_refits(tmp_path: Pa
     # every save is at an episode boundary, long before the first refit at step 1000
     assert len(saves) >= 2 and all(s < 120 for s in saves), saves
     assert agent.refit_slot == 0 and not agent.policy.ready  # no refit yet: random actions throughout
+
+
+@pytest.mark.parametrize("steps", [7, 23])  # part-filled, and wrapped around a capacity of 10 or 1000
+@pytest.mark.parametrize("capacity", [10, 1000])
+def test_checkpoints_store_only_the_filled_rows_of_a_buffer_and_restore_them(steps: int,
+                                                                             capacity: int) -> None:
+    import gymnasium as gym
+    import numpy as np
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    from mbrl_agents.checkpoint import _load_buffer, _save_buffer
+
+    obs_space = gym.spaces.Box(-1.0, 1.0, (3,))
+    act_space = gym.spaces.Box(-1.0, 1.0, (2,))
+    rng = np.random.default_rng(0)
+    buffer = ReplayBuffer(capacity, obs_space, act_space, device="cpu")
+    for _ in range(steps):
+        buffer.add(rng.normal(size=(1, 3)), rng.normal(size=(1, 3)), rng.normal(size=(1, 2)),
+                   rng.normal(size=1), np.array([rng.random() < 0.2]), [{}])
+    arrays: dict[str, np.ndarray] = {}
+    _save_buffer(arrays, "replay_", buffer)
+    assert len(arrays["replay_observations"]) == min(steps, capacity)
+    restored = ReplayBuffer(capacity, obs_space, act_space, device="cpu")
+    _load_buffer(arrays, "replay_", restored)
+    assert (restored.pos, restored.full) == (buffer.pos, buffer.full)
+    for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+        np.testing.assert_array_equal(getattr(restored, name), getattr(buffer, name))
