@@ -293,6 +293,10 @@ class _MetricsEvalCallback(EvalCallback):
         """The env's per-episode ``info`` counts that the evaluations report."""
         return self._episode_info.keys
 
+    def current_metrics(self) -> dict[str, Any]:
+        """The per-episode counts of the evaluation under way (or the last one), and their means."""
+        return self._episode_info.record()
+
     def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
         super()._log_success_callback(locals_, globals_)
         before = {k: len(v) for k, v in self._episode_info.values.items()}
@@ -432,8 +436,10 @@ def _write_yaml(path: Path, data: Mapping[str, Any]) -> None:
 
 def _print_eval(verbose: int, record: Mapping[str, Any]) -> None:
     if verbose:
+        extra = "".join(f", {k.removesuffix('_mean')} {float(v):.1f}" for k, v in record.items()
+                        if k.endswith("_mean") and k != "return_mean")
         print(f"eval @ {record['timesteps']:>7d} steps: return {record['return_mean']:9.1f}"
-              f" +/- {record['return_std']:.1f}", flush=True)
+              f" +/- {record['return_std']:.1f}{extra}", flush=True)
 
 
 class _PrintEpisodes(BaseCallback):
@@ -459,9 +465,14 @@ class _PrintEval(BaseCallback):
 
     def _on_step(self) -> bool:
         assert isinstance(self.parent, EvalCallback)
-        r = self.parent.evaluations_results[-1]
-        _print_eval(self.verbose, {"timesteps": self.parent.evaluations_timesteps[-1],
-                                   "return_mean": float(np.mean(r)), "return_std": float(np.std(r))})
+        parent = self.parent
+        r = parent.evaluations_results[-1]
+        record = {"timesteps": parent.evaluations_timesteps[-1], "return_mean": float(np.mean(r)),
+                  "return_std": float(np.std(r)),
+                  "length_mean": float(np.mean(parent.evaluations_length[-1]))}
+        if isinstance(parent, _MetricsEvalCallback):  # this evaluation's counts (bounces ...)
+            record.update({k: v for k, v in parent.current_metrics().items() if k.endswith("_mean")})
+        _print_eval(self.verbose, record)
         return True
 
 

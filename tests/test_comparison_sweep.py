@@ -108,3 +108,34 @@ def test_the_ray_backend_gives_the_local_backend_s_summaries(tmp_path: Path) -> 
         b = json.loads(run.summary_path(ray_out).read_text())
         a.pop("wall_time_s"), b.pop("wall_time_s")
         assert a == b
+
+
+def test_a_run_that_another_live_sweep_process_holds_is_skipped_and_a_stale_lock_taken_over(
+        tmp_path: Path) -> None:
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from mbrl_agents.comparison.sweep import BUSY, acquire_lock
+
+    cfg = SweepConfig(algos=("random",), envs=("Pendulum-v1",), seeds=(0, 1), total_timesteps=0,
+                      eval_freq=0, eval_episodes=1)
+    tmp_path.mkdir(exist_ok=True)
+    held = cfg.runs()[0].lock_path(tmp_path)
+    assert acquire_lock(held)  # this process runs seed 0 (as another sweep process would)
+    assert held.read_text().split() == [socket.gethostname(), str(os.getpid())]
+    assert not acquire_lock(held)
+    codes = run_sweep(cfg, tmp_path, verbose=False)
+    assert codes == {"random_Pendulum-v1_s0": BUSY, "random_Pendulum-v1_s1": 0}
+    assert not cfg.runs()[0].summary_path(tmp_path).exists() and held.exists()
+    assert not cfg.runs()[1].lock_path(tmp_path).exists()  # released when the run ended
+    # a lock whose process died is stale: the next sweep takes it over and runs the run
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    held.write_text(f"{socket.gethostname()} {dead}\n")
+    assert run_sweep(cfg, tmp_path, verbose=False) == {"random_Pendulum-v1_s0": 0}
+    assert not held.exists()
+    # a lock of another host cannot be checked from here: it is left alone
+    held.write_text("some-other-host 1\n")
+    assert not acquire_lock(held)

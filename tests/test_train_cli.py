@@ -239,14 +239,19 @@ def test_episode_metrics_are_read_at_each_episode_end() -> None:
     assert _EpisodeInfo(()).record() == {}
 
 
-def test_ball_paddle_bounces_in_summary_and_tensorboard(tmp_path: Path) -> None:
+def test_ball_paddle_bounces_in_summary_tensorboard_and_log(tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
     pytest.importorskip("mujoco")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     summary = train(TrainConfig(algo="sac", env="mbrl/BallPaddle-v0", total_timesteps=120, eval_freq=60,
-                                eval_episodes=2, tensorboard_log=str(tmp_path), verbose=0,
+                                eval_episodes=2, tensorboard_log=str(tmp_path), verbose=1,
                                 hyperparams={"learning_starts": 50, "batch_size": 16}))
     assert [e["timesteps"] for e in summary["eval"]] == [60, 120]
+    printed = [line for line in capsys.readouterr().out.splitlines() if line.startswith("eval @")]
+    assert len(printed) == 2  # one line per evaluation, with its mean length and bounces
+    for line, record in zip(printed, summary["eval"]):
+        assert line.endswith(f"length {record['length_mean']:.1f}, bounces {record['bounces_mean']:.1f}")
     for record in summary["eval"]:
         assert len(record["bounces"]) == 2 and record["bounces_mean"] == np.mean(record["bounces"])
         assert all(b == int(b) >= 0 for b in record["bounces"])

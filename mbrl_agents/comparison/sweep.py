@@ -13,7 +13,11 @@ Its results folder holds
 - ``checkpoints/<name>/``: a running run's checkpoint (removed when it completes); a sweep restarted
   after a kill skips the finished runs and continues the killed ones from their checkpoints
   (``train.py --resume``), their TensorBoard curves continuing in the same run folders;
-- ``<name>.log``: the output of a run that failed.
+- ``<name>.lock``: held while a sweep process runs the run (its host and process id): another
+  sweep over the same folder skips that run instead of running it twice, and takes over a lock
+  whose process has died (on this host; a lock of another host stays until removed by hand);
+- ``<name>.log``: a running run's output -- one line per training episode and per evaluation
+  (``tail -f`` it to watch a long run) -- removed when the run succeeds, kept when it fails.
 
 Backends: ``local`` (default) runs ``jobs`` training processes at a time on this machine; ``ray``
 submits each run as a Ray task with ``num_cpus`` / ``num_gpus`` (joining the cluster at
@@ -25,8 +29,10 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -78,6 +84,10 @@ class RunSpec:
         """Where the run's output goes (kept only if it fails)."""
         return out / f"{self.name}.log"
 
+    def lock_path(self, out: Path) -> Path:
+        """The file a sweep process holds while it runs this run (see the module docstring)."""
+        return out / f"{self.name}.lock"
+
     def settings(self) -> dict[str, Any]:
         """What must agree between two sweeps that share this run."""
         return {"total_timesteps": self.total_timesteps, "eval_freq": self.eval_freq,
@@ -94,7 +104,7 @@ class RunSpec:
                 "--seed", str(self.seed), "--total-timesteps", str(self.total_timesteps),
                 "--eval-freq", str(self.eval_freq), "--eval-episodes", str(self.eval_episodes),
                 "--tensorboard-log", str(tensorboard_log or out / "tb"),
-                "--json-summary", str(self.summary_path(out)), "--verbose", "0",
+                "--json-summary", str(self.summary_path(out)), "--verbose", "1",
                 "--checkpoint-dir", str(self.checkpoint_dir(out)), "--resume"]
 
     def checkpoint_dir(self, out: Path) -> Path:
@@ -258,6 +268,61 @@ def pending(runs: Sequence[RunSpec], out: Path) -> list[RunSpec]:
     return [r for r in runs if not r.summary_path(out).exists()]
 
 
+#: Exit code reported for a run skipped because another live sweep process holds its lock.
+BUSY = -1
+#: A lock file still empty after this many seconds is stale (its writer died between create and write).
+EMPTY_LOCK_GRACE_S = 30.0
+
+
+def _lock_holder_alive(lock: Path) -> bool:
+    """Whether the process named in a lock file (``host pid``) may still run: a live pid on this
+    host, any pid of another host (it cannot be checked from here), or a lock just being written."""
+    try:
+        text = lock.read_text().split()
+        age = time.time() - lock.stat().st_mtime
+    except OSError:  # gone meanwhile
+        return False
+    if len(text) != 2 or not text[1].isdigit():
+        return age < EMPTY_LOCK_GRACE_S
+    host, pid = text[0], int(text[1])
+    if host != socket.gethostname():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def acquire_lock(lock: Path) -> bool:
+    """Takes a run's lock (atomically creates it with this host and pid); False if a live process
+    holds it. A stale lock (its process died) is taken over."""
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            if _lock_holder_alive(lock):
+                return False
+            lock.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as fh:
+            fh.write(f"{socket.gethostname()} {os.getpid()}\n")
+        return True
+    return False
+
+
+def _run_locked(command: list[str], log: Path, lock: Path) -> int:
+    """:func:`_run_process` under the run's lock; :data:`BUSY` if another process holds it."""
+    if not acquire_lock(lock):
+        return BUSY
+    try:
+        return _run_process(command, log)
+    finally:
+        lock.unlink(missing_ok=True)
+
+
 def _run_process(command: list[str], log: Path, extra_env: Mapping[str, str] | None = None) -> int:
     """Runs one training process; keeps its output only if it fails. Returns the exit code."""
     env = {**os.environ, **RUN_ENV, **(extra_env or {})}
@@ -276,7 +341,7 @@ def run_local(runs: Sequence[RunSpec], out: Path, jobs: int = 2,
         raise SweepError(f"jobs must be >= 1, got {jobs}")
 
     def launch(run: RunSpec) -> int:
-        rc = _run_process(run.command(out, tensorboard_log), run.log_path(out))
+        rc = _run_locked(run.command(out, tensorboard_log), run.log_path(out), run.lock_path(out))
         if report is not None:
             report(run, rc)
         return rc
@@ -314,11 +379,12 @@ def run_ray(runs: Sequence[RunSpec], out: Path, address: str | None = None, num_
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
 
     @ray.remote(num_cpus=num_cpus, num_gpus=num_gpus)
-    def task(command: list[str], log: str) -> int:
-        return _run_process(command, Path(log))
+    def task(command: list[str], log: str, lock: str) -> int:
+        return _run_locked(command, Path(log), Path(lock))
 
     try:
-        refs = {task.remote(r.command(out, tensorboard_log), str(r.log_path(out))): r for r in runs}
+        refs = {task.remote(r.command(out, tensorboard_log), str(r.log_path(out)),
+                            str(r.lock_path(out))): r for r in runs}
         codes: dict[str, int] = {}
         remaining = list(refs)
         while remaining:
@@ -350,7 +416,8 @@ def run_sweep(config: SweepConfig, out: str | Path, backend: str = "local", jobs
         tensorboard_log: the TensorBoard root (default ``out/tb``).
 
     Returns:
-        Exit codes by run name of the runs started now (an empty dict when all were done).
+        Exit codes by run name of the runs started now (an empty dict when all were done;
+        :data:`BUSY` for a run that another sweep process was running, which this one skipped).
 
     Raises:
         SweepError: for a bad sweep, a foreign results folder or an unknown backend.
@@ -367,9 +434,14 @@ def run_sweep(config: SweepConfig, out: str | Path, backend: str = "local", jobs
               flush=True)
 
     def report(run: RunSpec, rc: int) -> None:
-        if verbose:
-            where = run.log_path(folder)
-            print(f"{'done' if rc == 0 else f'FAILED (rc={rc}, see {where})'}: {run.name}", flush=True)
+        if not verbose:
+            return
+        if rc == BUSY:
+            print(f"skipped: {run.name} (another sweep process runs it: {run.lock_path(folder)}; remove "
+                  "that file if none does)", flush=True)
+            return
+        where = run.log_path(folder)
+        print(f"{'done' if rc == 0 else f'FAILED (rc={rc}, see {where})'}: {run.name}", flush=True)
 
     if not todo:
         return {}
@@ -378,5 +450,5 @@ def run_sweep(config: SweepConfig, out: str | Path, backend: str = "local", jobs
     return run_local(todo, folder, jobs, report, tb)
 
 
-__all__ = ["BACKENDS", "RECORD", "RunSpec", "SweepConfig", "SweepError", "pending", "prepare_folder",
-           "run_local", "run_ray", "run_sweep", "validate"]
+__all__ = ["BACKENDS", "BUSY", "RECORD", "RunSpec", "SweepConfig", "SweepError", "acquire_lock", "pending",
+           "prepare_folder", "run_local", "run_ray", "run_sweep", "validate"]
