@@ -362,8 +362,11 @@ class BallPaddleEnv(MujocoEnv):
     plus the bounce counter and contact flags), so that a restored env replays bit for bit.
     """
 
-    #: ``episode_metrics``: the info counts an evaluation reports per episode (``mbrl_agents.training``).
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 50, "episode_metrics": ("bounces",)}
+    #: ``episode_metrics``: the info counts an evaluation reports per episode (``mbrl_agents.training``);
+    #: ``episode_success``: the minimum of each per-episode quantity (``length`` or a metric) for an
+    #: episode to count as juggling (issue 15's target; ``mbrl_agents.results.first_success``).
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50, "episode_metrics": ("bounces",),
+                "episode_success": {"length": 500, "bounces": 10}}
 
     def __init__(
         self,

@@ -53,6 +53,97 @@ def first_crossing(summary: Mapping[str, Any], threshold: float) -> int | None:
     return None
 
 
+def _episode_values(record: Mapping[str, Any], key: str) -> list[float] | None:
+    """The per-episode values of an evaluation record: ``length`` (its ``lengths``) or a metric."""
+    values = record.get("lengths" if key == "length" else key)
+    return None if not isinstance(values, list) else [float(v) for v in values]
+
+
+def first_success(summary: Mapping[str, Any], criterion: Mapping[str, float]) -> int | None:
+    """The first evaluated step at which some evaluation episode met every minimum of ``criterion``.
+
+    Args:
+        summary: a run summary whose evaluation records hold per-episode lists (``lengths`` and the
+            env's ``episode_metrics``, e.g. ``bounces``).
+        criterion: per-episode quantity -> minimum, e.g. ``{"length": 500, "bounces": 10}`` (an env's
+            ``metadata["episode_success"]``).
+
+    Returns:
+        The step, or None if no evaluation had such an episode (or the records lack a quantity).
+    """
+    for record in summary["eval"]:
+        columns = [_episode_values(record, key) for key in criterion]
+        if any(c is None for c in columns):
+            continue
+        for episode in zip(*columns):  # type: ignore[arg-type]
+            if all(v >= m for v, m in zip(episode, criterion.values())):
+                return int(record["timesteps"])
+    return None
+
+
+def record_at(summary: Mapping[str, Any], steps: int) -> Mapping[str, Any] | None:
+    """The evaluation record at exactly ``steps`` env steps, or None."""
+    return next((r for r in summary["eval"] if int(r["timesteps"]) == steps), None)
+
+
+def criterion_text(criterion: Mapping[str, float]) -> str:
+    """``{"length": 500, "bounces": 10}`` -> ``"length ≥ 500, bounces ≥ 10"``."""
+    return ", ".join(f"{k} ≥ {v:g}" for k, v in criterion.items())
+
+
+def variant_table(summaries: Sequence[Mapping[str, Any]], env_id: str, criterion: Mapping[str, float],
+                  metric: str, at_steps: Sequence[int] = (10_000,)) -> str:
+    """One env's variants (its ``ID@key=value`` specs) side by side: per algorithm the env steps
+    until an evaluation episode met ``criterion`` (per seed), and ``metric`` and the return at
+    fixed budgets (medians over seeds of the evaluations' means).
+
+    Args:
+        summaries: run summaries (those of other envs are ignored).
+        env_id: the env's id; its runs' ``env`` labels (``ID`` or ``ID@...``) become the columns.
+        criterion: per-episode minima (see :func:`first_success`).
+        metric: the per-episode metric shown at the budgets (e.g. ``"bounces"``).
+        at_steps: budgets to report besides each run's own; a budget no run evaluated is left out.
+
+    Returns:
+        Markdown (ends with a newline), or ``""`` when the env has no runs.
+    """
+    runs = [s for s in summaries if str(s["env"]).partition("@")[0] == env_id]
+    if not runs:
+        return ""
+    variants = sorted({str(s["env"]) for s in runs}, key=lambda e: (e != env_id, e))
+    names = [v.partition("@")[2] or "default" for v in variants]
+    lines = [f"| `{env_id}` | " + " | ".join(f"`{n}`" for n in names) + " |",
+             "|---|" + "---|" * len(variants)]
+    grouped = group(runs)
+    for algo in sorted({str(s["algo"]) for s in runs}):
+        cells = []
+        for v in variants:
+            mine = grouped.get((algo, v), [])
+            cells.append("–" if not mine else ", ".join(
+                f"s{r['seed']}: " + ("never" if (st := first_success(r, criterion)) is None else f"{st:,}")
+                for r in mine))
+        lines.append(f"| {algo}: env steps until an eval episode has {criterion_text(criterion)} | "
+                     + " | ".join(cells) + " |")
+        budgets = sorted({int(r["total_timesteps"]) for r in runs if r["algo"] == algo} | set(at_steps))
+        for steps in budgets:
+            cells, any_cell = [], False
+            for v in variants:
+                records = [rec for r in grouped.get((algo, v), [])
+                           if (rec := record_at(r, steps)) is not None]
+                if not records:
+                    cells.append("–")
+                    continue
+                any_cell = True
+                values = [float(rec.get(f"{metric}_mean", np.nan)) for rec in records]
+                returns = [float(rec["return_mean"]) for rec in records]
+                cells.append(f"{np.median(values):.1f} {metric}, return {np.median(returns):.1f} "
+                             f"({len(records)} seed{'s' if len(records) > 1 else ''})")
+            if any_cell:
+                lines.append(f"| {algo}: {metric} and return at {steps:,} steps | "
+                             + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def group(summaries: Iterable[Mapping[str, Any]]) -> dict[tuple[str, str], list[Mapping[str, Any]]]:
     """Groups summaries by ``(algo, env)``."""
     out: dict[tuple[str, str], list[Mapping[str, Any]]] = defaultdict(list)

@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from mbrl_agents.comparison.report import env_figures, pilco_cost_figure, score_statistics  # noqa: E402
-from mbrl_agents.comparison.sweep import BACKENDS, SweepConfig, SweepError, run_sweep  # noqa: E402
+from mbrl_agents.comparison.sweep import BACKENDS, BUSY, SweepConfig, SweepError, run_sweep  # noqa: E402
 from mbrl_agents.results import (  # noqa: E402
     csv_rows,
     keep_history,
@@ -45,6 +45,7 @@ from mbrl_agents.results import (  # noqa: E402
     plot_curves,
     replace_between_markers,
     score_references,
+    variant_table,
 )
 
 #: Return thresholds reported per env (Pendulum-v1: the usual "solved" line of -200).
@@ -73,6 +74,28 @@ def thresholds() -> dict[str, float]:
     return out
 
 
+def success_criteria(env_ids: set[str]) -> dict[str, tuple[dict[str, float], str]]:
+    """Per env id whose class declares ``metadata["episode_success"]`` (``mbrl/BallPaddle-v0``):
+    that criterion and the metric its tables show (the first of ``metadata["episode_metrics"]``)."""
+    import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
+
+    import envs  # noqa: F401  (registers the mbrl/ ids)
+
+    out = {}
+    for env_id in sorted(env_ids):
+        try:
+            spec = gym.spec(env_id)
+        except gym.error.Error:
+            continue
+        creator = spec.entry_point if callable(spec.entry_point) else load_env_creator(spec.entry_point)
+        metadata = getattr(creator, "metadata", None) or {}
+        criterion, metrics = metadata.get("episode_success"), tuple(metadata.get("episode_metrics", ()))
+        if criterion and metrics:
+            out[env_id] = ({str(k): float(v) for k, v in criterion.items()}, str(metrics[0]))
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     if args.config:
         if args.algos or args.envs:
@@ -94,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"compare.py: error: {err}", file=sys.stderr)
         return 2
     report(argparse.Namespace(folder=[str(args.out)], out=None, readme=args.readme))
-    return 1 if any(codes.values()) else 0
+    return 1 if any(c not in (0, BUSY) for c in codes.values()) else 0
 
 
 def report(args: argparse.Namespace) -> int:
@@ -130,6 +153,11 @@ def report(args: argparse.Namespace) -> int:
         table += ("\nThresholds: " + ", ".join(f"`{e}` {limits[e]:.1f} = normalised score {SCORE_THRESHOLD}"
                                                  for e in scored)
                   + " (`results/oracle/normalisation.json`); `Pendulum-v1` -200.\n")
+    criteria = success_criteria({str(s["env"]).partition("@")[0] for s in summaries})
+    for env_id, (criterion, metric) in criteria.items():
+        table += (f"\nThe variants of `{env_id}` side by side (an env's `metadata[\"episode_success\"]`; "
+                  "medians over seeds of the evaluations' means):\n\n"
+                  + variant_table(summaries, env_id, criterion, metric))
     has_curves = any(len(s["eval"]) > 1 for s in summaries)
     if has_curves:
         plot_curves(summaries, folder / "curves.png", limits)

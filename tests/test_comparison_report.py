@@ -82,3 +82,26 @@ def test_compare_report_combines_folders_and_skips_its_own_files(tmp_path: Path)
     assert "| pets | `E` |" in text and "| sac | `E` |" in text and "curves_E.png" in text
     alone = subprocess.run(cmd[:5] + ["--readme", str(tmp_path / "none.md")], capture_output=True, text=True)
     assert alone.returncode == 2 and "--out" in alone.stderr
+
+
+def test_compare_report_adds_the_variant_table_of_an_env_with_a_success_criterion(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    evals = [{"timesteps": 1000, "return_mean": 600.0, "return_std": 0.0, "lengths": [500],
+              "bounces": [12.0], "bounces_mean": 12.0, "length_mean": 500.0}]
+    for mode in ("torque", "joint_acc"):
+        s = {"algo": "pets", "env": f"mbrl/BallPaddle-v0@action_mode={mode}", "seed": 0,
+             "total_timesteps": 1000, "wall_time_s": 1.0, "eval": evals, "final_return_mean": 600.0,
+             "final_return_std": 0.0}
+        (tmp_path / f"pets_{mode}_s0.json").write_text(json.dumps(s))
+    cmd = [sys.executable, str(root / "scripts" / "compare.py"), "report", str(tmp_path),
+           "--readme", str(tmp_path / "none.md")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    text = (tmp_path / "README.md").read_text()
+    assert "| `mbrl/BallPaddle-v0` | `action_mode=joint_acc` | `action_mode=torque` |" in text
+    assert ("| pets: env steps until an eval episode has length ≥ 500, bounces ≥ 10 | s0: 1,000 | "
+            "s0: 1,000 |") in text

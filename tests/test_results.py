@@ -10,6 +10,7 @@ import pytest
 from mbrl_agents.results import (
     csv_rows,
     first_crossing,
+    first_success,
     keep_history,
     load_summaries,
     markdown_table,
@@ -17,6 +18,7 @@ from mbrl_agents.results import (
     plot_curves,
     replace_between_markers,
     score_references,
+    variant_table,
 )
 
 
@@ -95,3 +97,46 @@ def test_keep_history_carries_the_hand_written_section_over() -> None:
     assert keep_history("# no history here\n", "new\n") == "new\n"
     # a README begun by hand with only its history (before the first report)
     assert keep_history("## History\n\n- first\n", "# t\n") == "# t\n\n## History\n\n- first\n"
+
+
+def _juggling(algo: str, env: str, seed: int, episodes: list[list[tuple[int, float, float]]]) -> dict:
+    """A summary whose evaluations (every 1,000 steps) have episodes of (length, bounces, return)."""
+    evals = [{"timesteps": 1000 * (i + 1), "return_mean": sum(e[2] for e in eps) / len(eps),
+              "return_std": 0.0,
+              "lengths": [e[0] for e in eps], "bounces": [e[1] for e in eps],
+              "bounces_mean": sum(e[1] for e in eps) / len(eps)} for i, eps in enumerate(episodes)]
+    return {"algo": algo, "env": env, "seed": seed, "total_timesteps": 1000 * len(episodes),
+            "wall_time_s": 3.0,
+            "eval": evals, "final_return_mean": evals[-1]["return_mean"], "final_return_std": 0.0}
+
+
+def test_first_success_needs_one_episode_meeting_every_minimum() -> None:
+    criterion = {"length": 500, "bounces": 10}
+    s = _juggling("pets", "mbrl/BallPaddle-v0", 0, [
+        [(500, 9.0, 1.0), (200, 12.0, 1.0)],  # long enough, or bouncy enough, never both in one episode
+        [(499, 14.0, 1.0), (500, 10.0, 1.0)],  # the second meets both
+        [(500, 20.0, 1.0)]])
+    assert first_success(s, criterion) == 2000
+    assert first_success(s, {"length": 500, "bounces": 15}) == 3000
+    assert first_success(s, {"length": 501}) is None
+    assert first_success(s, {"spins": 1}) is None  # a quantity the records lack
+
+
+def test_variant_table_puts_an_env_s_variants_side_by_side() -> None:
+    criterion = {"length": 500, "bounces": 10}
+    good, bad = [(500, 12.0, 600.0)], [(100, 2.0, 50.0)]
+    runs = [_juggling("pets", "mbrl/BallPaddle-v0@action_mode=joint_acc", 0, [bad, good]),
+            _juggling("pets", "mbrl/BallPaddle-v0@action_mode=joint_acc", 1, [bad, bad]),
+            _juggling("pets", "mbrl/BallPaddle-v0", 0, [good, good]),
+            _juggling("sac", "mbrl/BallPaddle-v0", 0, [bad, bad, bad]),
+            _juggling("sac", "Pendulum-v1", 0, [good])]
+    table = variant_table(runs, "mbrl/BallPaddle-v0", criterion, "bounces", at_steps=(1000,))
+    lines = table.splitlines()
+    assert lines[0] == "| `mbrl/BallPaddle-v0` | `default` | `action_mode=joint_acc` |"
+    assert "| pets: env steps until an eval episode has length ≥ 500, bounces ≥ 10 | s0: 1,000 | " \
+           "s0: 2,000, s1: never |" in lines
+    assert "| pets: bounces and return at 2,000 steps | 12.0 bounces, return 600.0 (1 seed) | " \
+           "7.0 bounces, return 325.0 (2 seeds) |" in lines
+    assert "| sac: bounces and return at 3,000 steps | 2.0 bounces, return 50.0 (1 seed) | – |" in lines
+    assert "| sac: env steps until an eval episode has length ≥ 500, bounces ≥ 10 | s0: never | – |" in lines
+    assert variant_table(runs, "mbrl/Other-v0", criterion, "bounces") == ""

@@ -6,7 +6,8 @@
   a ball--paddle contact (the ball's vertical velocity changes by more than 0.05 m/s beyond
   gravity's). Errors are RMSEs in units of the spread of each dim's one-step change.
 - ``decision``: a PETS decision at the shipped BallPaddle settings (``joint_acc``), plain and
-  structured, beside ``Pendulum-v1`` at its shipped settings; closed loop on the real env after a
+  structured (and structured with the smaller :data:`SMALLER_POPULATIONS`), beside ``Pendulum-v1``
+  at its shipped settings; closed loop on the real env after a
   fit on random transitions. Target (issue 15): 50 ms where the ``Pendulum-v1`` decision takes
   30 ms, i.e. at most 5/3 of it on the same machine.
 - ``refit``: the structured model's fit at 5,000 transitions of the juggler: from scratch (the
@@ -31,6 +32,10 @@ REPORT_FIELDS = ("part", "model", "env", "population", "horizon", "median_ms", "
 ENV = "mbrl/BallPaddle-v0"
 MODE = "joint_acc"
 DECISION_RATIO_TARGET = 50.0 / 30.0
+#: Smaller populations measured beside the shipped one with the structured model: the checkpointed
+#: joint_acc agent of results/ball_paddle (4,722 steps) juggled as well with 50 samples as with
+#: 100 (results/ball_paddle/README.md, "planner size").
+SMALLER_POPULATIONS = (50,)
 REFIT_TARGET_S = 2.0
 
 
@@ -136,12 +141,14 @@ def bench_ball_paddle_agents(opts: Opts) -> list[Row]:
                  "population": pendulum["population"], "horizon": pendulum["horizon"], "median_ms": pend,
                  "ratio_vs_pendulum": 1.0,
                  "load_1min": os.getloadavg()[0]})
-    for structure in (None, "ball_paddle"):
-        times = _decisions(ENV, {"action_mode": MODE}, {**settings, "structure": structure}, steps,
-                           opts.quick)
+    sizes = [(None, settings["population"]), ("ball_paddle", settings["population"])]
+    sizes += [("ball_paddle", p) for p in SMALLER_POPULATIONS if not opts.quick]
+    for structure, population in sizes:
+        times = _decisions(ENV, {"action_mode": MODE},
+                           {**settings, "structure": structure, "population": population}, steps, opts.quick)
         med = statistics.median(times)
         rows.append({"part": "decision", "model": structure or "plain", "env": f"{ENV}@action_mode={MODE}",
-                     "population": settings["population"], "horizon": settings["horizon"], "median_ms": med,
+                     "population": population, "horizon": settings["horizon"], "median_ms": med,
                      "p90_ms": float(np.percentile(times, 90)), "ratio_vs_pendulum": med / pend,
                      "target": f"<= {DECISION_RATIO_TARGET:.2f}x Pendulum-v1",
                      "meets_target": med / pend <= DECISION_RATIO_TARGET, "load_1min": os.getloadavg()[0]})
