@@ -88,6 +88,9 @@ def test_a_local_sweep_runs_every_run_once_and_skips_finished_ones(tmp_path: Pat
         summary = json.loads(run.summary_path(tmp_path).read_text())
         assert (summary["algo"], summary["env"], summary["seed"]) == (run.algo, run.env, run.seed)
     assert set(json.loads((tmp_path / "sweep.json").read_text())["runs"]) == set(codes)
+    for run in cfg.runs():  # the trained agents are kept
+        saved = run.agent_path(tmp_path)  # (the non-learning agents save their settings as .json)
+        assert saved.parent.name == "agents" and any(saved.parent.glob(f"{run.name}.*"))
     command = cfg.runs()[0].command(tmp_path)  # every run logs under the sweep's one TensorBoard root
     assert command[command.index("--tensorboard-log") + 1] == str(tmp_path / "tb")
     assert pending(cfg.runs(), tmp_path) == []

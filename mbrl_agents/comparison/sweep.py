@@ -10,6 +10,8 @@ Its results folder holds
   run finished; a restarted sweep skips those runs), the files ``scripts/compare.py report`` reads;
 - ``tb/``: one TensorBoard root for all runs (``tensorboard --logdir <folder>/tb`` overlays them on
   the same ``eval/mean_reward`` axis);
+- ``agents/<name>.zip``: each finished run's trained agent (``load`` it with its algorithm's class,
+  e.g. to render it; not in git);
 - ``checkpoints/<name>/``: a running run's checkpoint (removed when it completes); a sweep restarted
   after a kill skips the finished runs and continues the killed ones from their checkpoints
   (``train.py --resume``), their TensorBoard curves continuing in the same run folders;
@@ -105,7 +107,13 @@ class RunSpec:
                 "--eval-freq", str(self.eval_freq), "--eval-episodes", str(self.eval_episodes),
                 "--tensorboard-log", str(tensorboard_log or out / "tb"),
                 "--json-summary", str(self.summary_path(out)), "--verbose", "1",
-                "--checkpoint-dir", str(self.checkpoint_dir(out)), "--resume"]
+                "--checkpoint-dir", str(self.checkpoint_dir(out)), "--resume",
+                "--save-path", str(self.agent_path(out))]
+
+    def agent_path(self, out: Path) -> Path:
+        """Where the trained agent is saved when the run completes (SB3 zip; its resolved
+        configuration beside it as ``.config.yml``)."""
+        return out / "agents" / f"{self.name}.zip"
 
     def checkpoint_dir(self, out: Path) -> Path:
         """Where the run keeps its resumable checkpoint while it runs (:mod:`mbrl_agents.checkpoint`)."""
