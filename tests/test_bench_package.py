@@ -117,3 +117,20 @@ def test_run_section_and_report_only(tmp_path: Path) -> None:
         assert main(["--report-only", "--out", str(tmp_path), "--readme", str(readme)]) == 0
     folder = (tmp_path / "README.md").read_text()
     assert folder.endswith("|\n\n\n" + history) and folder.count("## History") == 1
+
+
+def test_decision_times_refuse_an_agent_without_a_fitted_model() -> None:
+    """An unfitted planner acts at random in microseconds: timing it would report no planning."""
+    import gymnasium as gym
+
+    from mbrl_agents.agents import PETS
+    from mbrl_agents.bench.harness import closed_loop_decision_ms
+
+    agent = PETS("Pendulum-v1", seed=0, horizon=3, population=8, iterations=1, particles=1,
+                 planner_config={"num_elites": 2}, ensemble={"members": 2, "hidden": [8], "epochs": 1},
+                 learning_starts=20, refit_every=10**6)
+    agent.learn(20)  # the schedule's first fit would come at 10**6 steps
+    with pytest.raises(RuntimeError, match="no fitted model"):
+        closed_loop_decision_ms(agent, gym.make("Pendulum-v1"), 4)
+    agent.fit_model()
+    assert len(closed_loop_decision_ms(agent, gym.make("Pendulum-v1"), 4)) == 2

@@ -116,7 +116,8 @@ def _decisions(env_id: str, env_kwargs: dict[str, Any], settings: dict[str, Any]
     kw["ensemble"] = {**kw.get("ensemble", {}), "epochs": 2 if quick else 30}
     kw.update(learning_starts=300, refit_every=10**6)
     agent = PETS(gym.make(env_id, **env_kwargs), seed=0, **kw)
-    agent.learn(301)  # 300 random steps, then the fit
+    agent.learn(300)  # 300 random steps (the schedule's first refit would come at 10**6) ...
+    agent.fit_model()  # ... then one fit
     return closed_loop_decision_ms(agent, gym.make(env_id, **env_kwargs), steps)
 
 

@@ -105,8 +105,16 @@ def median_time(fn: Callable[[], Any], repeats: int, warmup: bool = True) -> flo
 
 def closed_loop_decision_ms(agent: Any, env: Any, steps: int, seed: int = 1) -> list[float]:
     """Milliseconds of each of ``agent.predict``'s decisions over ``steps`` closed-loop steps of
-    ``env`` (reset on episode end, then closed), the first two (warm-up) left out."""
+    ``env`` (reset on episode end, then closed), the first two (warm-up) left out.
+
+    Raises:
+        RuntimeError: if the agent's model is not fitted yet (it would act at random, and the
+            times would measure no planning at all).
+    """
     import numpy as np
+
+    if not getattr(getattr(agent, "policy", None), "ready", True):
+        raise RuntimeError(f"{type(agent).__name__} has no fitted model: fit it before timing decisions")
 
     obs, _ = env.reset(seed=seed)
     times, start = [], True
