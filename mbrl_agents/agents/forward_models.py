@@ -75,14 +75,20 @@ FORWARD_MODELS: dict[str, Callable[[int, int, dict[str, Any], int, torch.device]
 
 
 def build_forward_model(kind: str, obs_dim: int, act_dim: int, overrides: dict[str, Any] | None, seed: int,
-                        device: torch.device) -> ForwardModel:
-    """The forward model of ``kind`` with plain ``overrides`` of its settings.
+                        device: torch.device, structure: str | None = None) -> ForwardModel:
+    """The forward model of ``kind`` with plain ``overrides`` of its settings; with ``structure``
+    (``kind="ensemble"`` only) the ensemble completes that registered structure (:func:`ensemble_model`).
 
     Raises:
-        ValueError: for an unknown kind or setting.
+        ValueError: for an unknown kind, setting or structure, or a structure with another kind.
     """
     if kind not in FORWARD_MODELS:
         raise ValueError(f"unknown model {kind!r}; valid: {', '.join(FORWARD_MODELS)}")
+    if structure:
+        if kind != "ensemble":
+            raise ValueError(f"a structure completes an ensemble, not model={kind!r}")
+        config = ensemble_config(dict(overrides or {}), int(seed), device)
+        return ensemble_model(int(obs_dim), int(act_dim), config, structure)
     return FORWARD_MODELS[kind](int(obs_dim), int(act_dim), dict(overrides or {}), int(seed), device)
 
 

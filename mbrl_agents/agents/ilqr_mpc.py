@@ -28,12 +28,7 @@ import torch
 from torch import Tensor
 
 from mbrl_agents.agents.base import ModelBasedAlgorithm, MPCPolicy
-from mbrl_agents.agents.forward_models import (
-    build_forward_model,
-    ensemble_config,
-    ensemble_model,
-    ensemble_overrides,
-)
+from mbrl_agents.agents.forward_models import build_forward_model, ensemble_overrides
 from mbrl_agents.configs import build_config
 from mbrl_agents.control import ILQRConfig, ilqr
 from mbrl_agents.control.mpc import MPC, MPCConfig
@@ -110,9 +105,7 @@ class ILQRPolicy(MPCPolicy):
                  **kwargs: Any) -> None:
         if model not in MODELS:
             raise ValueError(f"unknown model {model!r}; valid: {', '.join(MODELS)}")
-        if structure and model != "ensemble":
-            raise ValueError(f"a structure completes an ensemble, not model={model!r}")
-        self.structure = structure or None
+        self.structure = structure or None  # (build_forward_model refuses one with model="gp")
         if int(multi_start) < 1 or int(multi_start_iterations) < 1:
             raise ValueError(f"need multi_start >= 1 and multi_start_iterations >= 1, got {multi_start}, "
                              f"{multi_start_iterations}")
@@ -131,11 +124,8 @@ class ILQRPolicy(MPCPolicy):
         self.mid = (0.5 * (self.u_low + self.u_high)).to(self.device)  # (m,) centre of the action box
 
     def _build_model(self) -> Any:
-        if self.structure:
-            config = ensemble_config(self.model_overrides, self.seed_value, self.device)
-            return ensemble_model(self.obs_dim, self.act_dim, config, self.structure)
         return build_forward_model(self.model_kind, self.obs_dim, self.act_dim, self.model_overrides,
-                                   self.seed_value, self.device)
+                                   self.seed_value, self.device, self.structure)
 
     def _new_mpc(self) -> MPC:
         return MPC(self._solve, self.act_dim, self.mpc_config, self.u_low.to(self.device),

@@ -300,7 +300,7 @@ def _lock_holder_alive(lock: Path) -> bool:
     except ProcessLookupError:
         return False
     except PermissionError:  # alive, another user's
-        return True
+        pass
     return True
 
 
