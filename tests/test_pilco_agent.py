@@ -16,7 +16,14 @@ from gymnasium import spaces
 
 import envs  # noqa: F401
 from mbrl_agents.agents.base import buffer_transitions
-from mbrl_agents.agents.pilco import PILCO, PILCO_TASKS, PILCODynamics, _task_for
+from mbrl_agents.agents.pilco import (
+    MIN_POLICY_SCALE,
+    PILCO,
+    PILCO_TASKS,
+    PILCODynamics,
+    TrialLimit,
+    _task_for,
+)
 from mbrl_agents.models.data import DataError, Transitions
 from mbrl_agents.models.gp import GPConfig
 from mbrl_agents.models.pilco import features
@@ -65,6 +72,71 @@ def test_learns_episodically_logs_and_keeps_the_cost_history(tmp_path: Path) -> 
     assert_scalar_tags(tmp_path, ("pilco/expected_cost", "pilco/optimisation_s", "pilco/evaluations",
                                   "pilco/predicted_cost", "pilco/realised_cost", "model/log_ml_after",
                                   "model/snr_max", "model/fit_time_s"))
+
+
+def test_trial_limit_truncates_and_resets_only_the_envs_that_reach_it() -> None:
+    """Sub-envs end at ``steps`` as a truncation (terminal observation, episode info) and start
+    afresh; an episode that the env itself ends sooner resets the count."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    venv = make_vec_env("Pendulum-v1", n_envs=2, seed=0, env_kwargs={"max_episode_steps": 3})
+    with pytest.raises(ValueError, match="trial_steps"):
+        TrialLimit(venv, 0)
+    limited = TrialLimit(make_vec_env("mbrl/PendulumSwingUp-v0", n_envs=2, seed=0), 4)
+    limited.reset()
+    ends = []
+    for t in range(1, 10):
+        obs, rewards, dones, infos = limited.step(np.zeros((2, 1), dtype=np.float32))
+        if dones.any():
+            assert dones.all()
+            ends.append(t)
+            for i in range(2):
+                assert infos[i]["TimeLimit.truncated"] and infos[i]["episode"]["l"] == 4
+                assert infos[i]["terminal_observation"].shape == (3,)
+                assert not np.array_equal(infos[i]["terminal_observation"], obs[i])  # obs is the new start
+    assert ends == [4, 8]
+    shorter = TrialLimit(venv, 5)
+    shorter.reset()
+    ends = [t for t in range(1, 8) if shorter.step(np.zeros((2, 1), dtype=np.float32))[2].all()]
+    assert ends == [3, 6]  # the env's own limit, and the trial count restarts with it
+
+
+def test_trials_shorter_than_the_episodes_give_more_optimisations(tmp_path: Path) -> None:
+    """``trial_steps``: 60 steps of a 200-step env are 1 random and 2 optimised trials of 20."""
+    agent = PILCO("mbrl/PendulumSwingUp-v0", seed=0, trial_steps=20, **TINY)
+    agent.learn(60)
+    assert agent._episode_num == 3 and agent._n_updates == 3 and len(agent.cost_history) == 2
+    assert agent.policy.ready
+    assert isinstance(agent.get_env(), TrialLimit)
+    starts = agent._buffer_starts(60).nonzero().flatten().tolist()
+    assert starts == [0, 20, 40]
+    agent.save(tmp_path / "pilco")
+    loaded = PILCO.load(tmp_path / "pilco", env="mbrl/PendulumSwingUp-v0")
+    assert loaded.trial_steps == 20
+    loaded.learn(20, reset_num_timesteps=False)  # wrapped on learn: one more trial, one more update
+    assert isinstance(loaded.get_env(), TrialLimit) and loaded._episode_num == 4
+    with pytest.raises(ValueError, match="trial_steps"):
+        PILCO("mbrl/PendulumSwingUp-v0", trial_steps=0)
+
+
+def test_a_fresh_rbf_policy_is_not_narrower_than_the_floor() -> None:
+    """Length-scales start at the visited features' spread, but never below MIN_POLICY_SCALE: the
+    swing-up pendulum's random episode barely moves, and the spread of its cos(phi) is 0.002."""
+    agent = PILCO("mbrl/PendulumSwingUp-v0", seed=0, trial_steps=20, **TINY)
+    agent.learn(20)
+    assert agent.replay_buffer is not None and isinstance(agent.action_space, spaces.Box)
+    data = buffer_transitions(agent.replay_buffer, agent.action_space)
+    spread = features(agent.policy.task.state_from_obs(data.obs.double()), (0,)).std(0)
+    assert float(spread.min()) < 0.01  # the narrow episode this guards against
+    wide = Transitions(data.obs * torch.tensor([1.0, 1.0, 40.0]), data.act, data.next_obs, data.reward,
+                       data.terminated)  # phi_dot 40 times as spread out
+    for d in (data, wide):
+        agent.policy._initialise(d, torch.Generator().manual_seed(0))
+        scales = agent.policy.controller.log_lengthscales.detach().exp()[0]
+        f = features(agent.policy.task.state_from_obs(d.obs.double()), (0,))
+        want = f.std(0).clamp_min(MIN_POLICY_SCALE)
+        torch.testing.assert_close(scales, want)
+    assert float(scales[0]) > 2 * MIN_POLICY_SCALE  # a wide feature keeps its own spread
 
 
 def test_the_policy_acts_inside_the_box_and_is_deterministic() -> None:

@@ -35,6 +35,8 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 from torch import Tensor
 
 import envs.cartpole_swingup as cartpole
@@ -54,6 +56,16 @@ from mbrl_agents.models.pilco import LinearPolicy, RBFPolicy, SaturatingCost, fe
 
 StateMap = Callable[[Tensor], Tensor]
 StateDiff = Callable[[Tensor, Tensor], Tensor]
+
+#: Smallest initial RBF length-scale (and linear-policy gain scale) per feature: the spread of sin
+#: or cos of an angle uniform on the circle, 1/sqrt(2) (pilco-matlab starts every length-scale at
+#: 1). Scaling by the random episode's spread alone gave the swing-up pendulum, whose random episode
+#: barely leaves the bottom, length-scales of 0.24 in phi_dot, 0.06 in sin(phi) and 0.002 in
+#: cos(phi): a policy that is zero a few degrees from where it started, with no gradient towards a
+#: swing-up. A floor of 1 instead changed the cart-pole's angle length-scales from 0.68-0.71 to 1,
+#: and seed 0 then stayed at an expected cost of 23 of 31 (-30.3 after 320 steps instead of -7.9):
+#: the policy search is that sensitive to its start (results/pilco/README.md).
+MIN_POLICY_SCALE = 2.0**-0.5
 
 
 def _identity(x: Tensor) -> Tensor:
@@ -338,10 +350,11 @@ class PILCOPolicy(PlannerPolicy):
         return costs, traj.means
 
     def _initialise(self, data: Transitions, generator: torch.Generator) -> None:
-        """A fresh random policy: RBF centres at visited states, scales of the visited features."""
+        """A fresh random policy: RBF centres at visited states, length-scales (and the linear
+        policy's gain scales) the visited features' spread, at least :data:`MIN_POLICY_SCALE`."""
         x = self.task.state_from_obs(data.obs.to(torch.float64))
         f = features(x, self.task.angle_dims)
-        scale = f.std(0).clamp_min(1e-3)
+        scale = f.std(0).clamp_min(MIN_POLICY_SCALE)
         if isinstance(self.controller, RBFPolicy):
             idx = torch.randperm(f.shape[0], generator=generator)[: self.n_basis]
             while idx.numel() < self.n_basis:  # fewer states than centres: repeat some
@@ -496,6 +509,56 @@ def _resolve_task(env_id: str | None, env_kwargs: dict[str, Any], task: dict[str
         float(task.get("min_start_std", base.min_start_std)))
 
 
+class TrialLimit(VecEnvWrapper):
+    """Ends every training episode after ``steps`` steps, as a time-limit truncation (PILCO's trials).
+
+    PILCO learns from trials as long as its planning horizon (pilco-matlab: ``T / dt`` steps), not
+    from the env's own, longer episodes: with the same budget of env steps that is more episodes,
+    so more fits and policy optimisations, each with data from the start distribution. A sub-env
+    that reaches ``steps`` without ending is reset at once; its info gets
+    ``terminal_observation``, ``TimeLimit.truncated = True`` and (as SB3's ``Monitor`` would write)
+    ``episode = {"r", "l", "t"}``. Episodes that end earlier are left alone.
+
+    Args:
+        venv: the training VecEnv (flat Box observations).
+        steps: the trial length, ``>= 1``.
+    """
+
+    def __init__(self, venv: VecEnv, steps: int) -> None:
+        if steps < 1:
+            raise ValueError(f"trial_steps must be >= 1, got {steps}")
+        super().__init__(venv)
+        self.steps = int(steps)
+        self._lengths = np.zeros(venv.num_envs, dtype=np.int64)
+        self._returns = np.zeros(venv.num_envs, dtype=np.float64)
+        self._t0 = time.time()
+
+    def reset(self) -> VecEnvObs:
+        """Resets every sub-env and the counters."""
+        self._lengths[:] = 0
+        self._returns[:] = 0.0
+        return self.venv.reset()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """The wrapped step; a sub-env at ``steps`` steps is truncated and reset."""
+        obs, rewards, dones, infos = self.venv.step_wait()
+        self._lengths += 1
+        self._returns += rewards
+        for i in np.flatnonzero(~dones & (self._lengths >= self.steps)):
+            assert isinstance(obs, np.ndarray)  # PILCO takes flat Box observations only
+            info = infos[i]
+            info["terminal_observation"] = obs[i].copy()
+            info["TimeLimit.truncated"] = True
+            info["episode"] = {"r": float(self._returns[i]), "l": int(self._lengths[i]),
+                               "t": round(time.time() - self._t0, 6)}
+            first, _ = self.venv.env_method("reset", indices=[int(i)])[0]
+            obs[i] = first
+            dones[i] = True
+        self._lengths[dones] = 0
+        self._returns[dones] = 0.0
+        return obs, rewards, dones, infos
+
+
 class PILCO(ModelBasedAlgorithm):
     """PILCO: GP dynamics, moment matching, analytic policy gradients (``--algo pilco``).
 
@@ -512,6 +575,9 @@ class PILCO(ModelBasedAlgorithm):
         controller: ``"rbf"`` (PILCO's RBF network, default) or ``"linear"``.
         n_basis: RBF centres.
         n_random: random episodes before the first fit.
+        trial_steps: end every training episode after this many steps (:class:`TrialLimit`;
+            PILCO's trials of the horizon's length, pilco-matlab's ``T / dt``); None: the env's own
+            episodes. Evaluation episodes (``evaluate_policy``, ``train.py``'s) are not affected.
         gp: :class:`~mbrl_agents.models.gp.GPConfig` overrides (defaults here: ``max_snr=500``,
             ``max_lengthscale_ratio=100``, ``max_points=600``).
         task: :class:`PILCOTask` settings as plain data for envs without a shipped task
@@ -527,7 +593,8 @@ class PILCO(ModelBasedAlgorithm):
     policy: PILCOPolicy
 
     def __init__(self, env: Any, horizon: int = 40, controller: str = "rbf", n_basis: int = 50,
-                 n_random: int = 1, gp: dict[str, Any] | None = None, task: dict[str, Any] | None = None,
+                 n_random: int = 1, trial_steps: int | None = None, gp: dict[str, Any] | None = None,
+                 task: dict[str, Any] | None = None,
                  max_evaluations: int = 150, time_budget_s: float = 20.0, restarts: int = 1,
                  include_noise: bool = True, buffer_size: int = 1_000_000, tensorboard_log: str | None = None,
                  verbose: int = 0, device: torch.device | str = "auto", seed: int | None = None,
@@ -540,6 +607,9 @@ class PILCO(ModelBasedAlgorithm):
                          "max_evaluations": int(max_evaluations), "time_budget_s": float(time_budget_s),
                          "restarts": int(restarts), "include_noise": bool(include_noise)}
         self.n_random = int(n_random)
+        if trial_steps is not None and trial_steps < 1:
+            raise ValueError(f"trial_steps must be >= 1 (or None), got {trial_steps}")
+        self.trial_steps = None if trial_steps is None else int(trial_steps)
         self.cost_history: list[dict[str, float]] = []
         self.search_history: list[dict[str, float]] = []
         self.trained_at_episode = -1
@@ -555,6 +625,10 @@ class PILCO(ModelBasedAlgorithm):
                      tb_log_name: str = "run", progress_bar: bool = False) -> tuple[int, Any]:
         if reset_num_timesteps:  # SB3 restarts its episode count
             self.trained_at_episode = -1
+        # wrapped here rather than in __init__: SB3's load builds the agent before it sets the saved
+        # trial_steps, and a checkpointed run resumes at an episode start (the counters at 0)
+        if self.trial_steps is not None and self.env is not None and not isinstance(self.env, TrialLimit):
+            self.env = TrialLimit(self.env, self.trial_steps)
         return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 
     def _sample_action(self, learning_starts: int, action_noise: Any = None,
@@ -633,4 +707,4 @@ class PILCO(ModelBasedAlgorithm):
         return [*super()._excluded_save_params(), "_episode_states"]
 
 
-__all__ = ["PILCO", "PILCODynamics", "PILCOPolicy", "PILCOTask", "PILCO_TASKS"]
+__all__ = ["PILCO", "PILCODynamics", "PILCOPolicy", "PILCOTask", "PILCO_TASKS", "TrialLimit"]

@@ -19,11 +19,14 @@ mbrl/CartPoleSwingUp-v0:
   restarts: 0
   gp: {max_points: 150, inducing_points: 100}
 mbrl/PendulumSwingUp-v0:
-  # Per-env settings, measured: the lecture's motor (3 N m < m g l) needs several swings, so the
-  # horizon is 4 s (80 steps of 0.05 s) and the tip cost is twice as wide as PILCO's pendulum (1 m
-  # instead of 0.5 m). With H = 50 and width 0.5 the expected cost stayed at 1.00 per step (no
-  # gradient from the hanging start: exp(-2^2 / (2 0.5^2)) = 3e-4) and seed 0 ended at -1405.
-  horizon: 80
+  # Per-env settings, measured: the lecture's motor (3 N m < m g l) needs several swings. The tip
+  # cost is twice as wide as PILCO's pendulum (1 m instead of 0.5 m). PILCO's trials (trial_steps)
+  # of the horizon's length, 6 s, inside the env's 10 s episodes: 600 steps are 1 random and 4
+  # optimised trials instead of 1 and 2. Probes on seed 0 (results/pilco/README.md, History): with
+  # H = 80 (4 s) and 80-step trials the policy swung up by 4 s and fell at the horizon's end
+  # (-1180 at 480 steps); H = 120 holds the pendulum up for longer.
+  horizon: 120
+  trial_steps: 120
   controller: rbf
   n_basis: 50
   n_random: 1
