@@ -24,7 +24,10 @@ mbrl/PendulumSwingUp-v0:
   # of the horizon's length, 6 s, inside the env's 10 s episodes: 600 steps are 1 random and 4
   # optimised trials instead of 1 and 2. Probes on seed 0 (results/pilco/README.md, History): with
   # H = 80 (4 s) and 80-step trials the policy swung up by 4 s and fell at the horizon's end
-  # (-1180 at 480 steps); H = 120 holds the pendulum up for longer.
+  # (-1180 at 480 steps); H = 120 holds the pendulum up for longer. These settings, 3 seeds: the
+  # threshold at 400, never, 400 steps. Seed 1's first search ended in a saturated policy (u = -3
+  # everywhere, no gradient through the squashing); restarts: 1 solved it at 400 in a probe, but
+  # the table's runs used restarts: 0, kept here until all seeds are re-run with it.
   horizon: 120
   trial_steps: 120
   controller: rbf
