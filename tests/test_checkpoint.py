@@ -28,6 +28,10 @@ RUNS = {
     "mbpo": ("mbpo", "Pendulum-v1", ["learning_starts=100", TINY_ENSEMBLE, "model_train_freq=100",
                                      "rollouts_per_step=10", "gradient_steps=2",
                                      "policy_kwargs={net_arch: [32, 32]}"]),
+    # trials of 100 steps (TrialLimit): checkpoints fall at trial starts, and a resumed run keeps them
+    "pilco": ("pilco", "mbrl/PendulumSwingUp-v0", ["horizon=5", "n_basis=5", "max_evaluations=4",
+                                                   "restarts=0", "trial_steps=100",
+                                                   "gp={max_points: 100, inducing_points: 20}"]),
 }
 
 
@@ -59,6 +63,8 @@ def kill_after_first_checkpoint_and_resume(name: str, out: Path) -> None:
     subprocess.run(command(name, out, "tb_b", "b.json", checkpoint), env=env, check=True, timeout=600)
     a, b = (json.loads((out / f).read_text()) for f in ("a.json", "b.json"))
     a.pop("wall_time_s"), b.pop("wall_time_s")
+    for search in (*a.get("pilco_searches", ()), *b.get("pilco_searches", ())):
+        search.pop("optimisation_s")  # wall-clock, like wall_time_s
     assert a == b  # every evaluation identical: the resumed run is the uninterrupted one
     assert [p.name for p in (out / "tb_b").iterdir()] == [p.name for p in (out / "tb_a").iterdir()]
     assert not checkpoint.exists()  # a finished run drops its checkpoint
@@ -69,7 +75,7 @@ def test_a_killed_pets_run_resumes_to_the_uninterrupted_summary(tmp_path: Path) 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["ilqr", "sac", "td3", "mbpo"])
+@pytest.mark.parametrize("name", ["ilqr", "sac", "td3", "mbpo", "pilco"])
 def test_killed_runs_of_every_kind_resume_exactly(name: str, tmp_path: Path) -> None:
     kill_after_first_checkpoint_and_resume(name, tmp_path)
 

@@ -463,10 +463,13 @@ class PILCOPolicy(PlannerPolicy):
     # ------------------------------------------------------------------ persistence
 
     def _planner_state(self) -> dict[str, Any]:
-        return {"improved": self.improved}
+        # the prediction too: a resumed run records the realised cost of the episode under way
+        return {"improved": self.improved, "predicted_costs": self.predicted_costs}
 
     def _load_planner_state(self, state: dict[str, Any]) -> None:
         self.improved = bool(state.get("improved", False))
+        predicted = state.get("predicted_costs")
+        self.predicted_costs = None if predicted is None else predicted.to(torch.float64)
 
 
 def _resolve_task(env_id: str | None, env_kwargs: dict[str, Any], task: dict[str, Any] | None,
