@@ -62,9 +62,10 @@ StateDiff = Callable[[Tensor, Tensor], Tensor]
 #: 1). Scaling by the random episode's spread alone gave the swing-up pendulum, whose random episode
 #: barely leaves the bottom, length-scales of 0.24 in phi_dot, 0.06 in sin(phi) and 0.002 in
 #: cos(phi): a policy that is zero a few degrees from where it started, with no gradient towards a
-#: swing-up. A floor of 1 instead changed the cart-pole's angle length-scales from 0.68-0.71 to 1,
-#: and seed 0 then stayed at an expected cost of 23 of 31 (-30.3 after 320 steps instead of -7.9):
-#: the policy search is that sensitive to its start (results/pilco/README.md).
+#: swing-up. A floor of 1 instead raised several of the cart-pole's initial length-scales too (its
+#: random episode spreads 0.4-0.8 in x, sin theta and cos theta), and seed 0 then stayed at an
+#: expected cost of 23 of 31 (-30.3 after 320 steps instead of -7.9): the policy search is that
+#: sensitive to its start (results/pilco/README.md).
 MIN_POLICY_SCALE = 2.0**-0.5
 
 
