@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from mbrl_agents.configs import plain
 
@@ -94,8 +94,7 @@ def _recorder(env: gym.Env[Any, Any]) -> RecordResetRNG | None:
 
 
 def _dummy(venv: VecEnv) -> DummyVecEnv:
-    while isinstance(venv, VecEnvWrapper):  # e.g. PILCO's TrialLimit
-        venv = venv.venv
+    venv = venv.unwrapped  # below any VecEnvWrapper, e.g. PILCO's TrialLimit
     if not isinstance(venv, DummyVecEnv):
         raise TypeError(f"checkpoints need a DummyVecEnv, got {type(venv).__name__}")
     return venv

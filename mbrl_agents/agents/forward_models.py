@@ -60,7 +60,7 @@ def ensemble_model(obs_dim: int, act_dim: int, config: EnsembleConfig,
 
 def _ensemble(obs_dim: int, act_dim: int, overrides: dict[str, Any], seed: int,
               device: torch.device) -> ForwardModel:
-    return GaussianEnsemble(obs_dim, act_dim, ensemble_config(overrides, seed, device))
+    return ensemble_model(obs_dim, act_dim, ensemble_config(overrides, seed, device))
 
 
 def _gp(obs_dim: int, act_dim: int, overrides: dict[str, Any], seed: int,
