@@ -13,6 +13,7 @@ import pytest
 import torch
 from conftest import assert_scalar_tags
 from gymnasium import spaces
+from torch import Tensor
 
 import envs  # noqa: F401
 from mbrl_agents.agents.base import buffer_transitions
@@ -117,6 +118,64 @@ def test_trials_shorter_than_the_episodes_give_more_optimisations(tmp_path: Path
     assert isinstance(loaded.get_env(), TrialLimit) and loaded._episode_num == 4
     with pytest.raises(ValueError, match="trial_steps"):
         PILCO("mbrl/PendulumSwingUp-v0", trial_steps=0)
+
+
+def test_trials_beside_an_eval_callback_raise_no_env_type_warning() -> None:
+    """SB3's EvalCallback warns when the training and eval VecEnvs differ in type; the trials'
+    wrapper differs on purpose, so that one warning is silenced (and only with trials)."""
+    import warnings
+
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.env_util import make_vec_env
+
+    for trial_steps in (20, None):
+        agent = PILCO("mbrl/PendulumSwingUp-v0", seed=0, trial_steps=trial_steps, **TINY)
+        callback = EvalCallback(make_vec_env("mbrl/PendulumSwingUp-v0", n_envs=1, seed=1), eval_freq=10**6)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            agent.learn(5, callback=callback)
+        same_type = [w for w in caught if "not of the same type" in str(w.message)]
+        assert not same_type, [str(w.message) for w in same_type]
+    # the filter is scoped to PILCO's setup: SB3's own check still fires elsewhere
+    wrapped = PILCO(TrialLimit(make_vec_env("mbrl/PendulumSwingUp-v0", n_envs=1), 20), seed=0, **TINY)
+    with pytest.warns(UserWarning, match="not of the same type"):
+        EvalCallback(make_vec_env("mbrl/PendulumSwingUp-v0", n_envs=1), eval_freq=10).init_callback(wrapped)
+
+
+def test_fresh_starts_run_only_on_what_the_current_search_leaves(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The current policy's search may use the whole budget; fresh random policies are searched
+    from only on the evaluations it left (an even share each), and the best policy is kept."""
+    agent = PILCO("mbrl/PendulumSwingUp-v0", seed=0, trial_steps=20, **{**TINY, "max_evaluations": 10,
+                                                                          "restarts": 2})
+    agent.learn(20)
+    assert agent.replay_buffer is not None and isinstance(agent.action_space, spaces.Box)
+    data = buffer_transitions(agent.replay_buffer, agent.action_space)
+    starts = agent._buffer_starts(len(data))
+    policy = agent.policy
+    calls: list[tuple[int, int, Tensor]] = []
+
+    def fake_search(uses: list[int], values: list[float]) -> Any:
+        def search(mu0: Tensor, S0: Tensor, state: Any, budget_end: float, eval_cap: int) -> float:
+            calls.append((state.evaluations, eval_cap, policy.controller.targets.detach().clone()))
+            state.evaluations = min(eval_cap, state.evaluations + uses[len(calls) - 1])
+            return values[len(calls) - 1]
+        return search
+
+    # the first search uses every evaluation: no fresh start
+    monkeypatch.setattr(policy, "_lbfgs", fake_search([10], [5.0]))
+    out = policy.improve(data, starts)
+    assert [(c[0], c[1]) for c in calls] == [(0, 10)] and out["starts"] == 1 and out["restart_best"] == 0
+    # it stops after 4: the two fresh starts share the 6 left (3 each); the second one wins
+    calls.clear()
+    monkeypatch.setattr(policy, "_lbfgs", fake_search([4, 3, 3], [5.0, 4.0, 6.0]))
+    out = policy.improve(data, starts)
+    assert [(c[0], c[1]) for c in calls] == [(0, 10), (4, 7), (7, 10)]
+    assert out["starts"] == 3 and out["restart_best"] == 1 and out["first_start_cost"] == 5.0
+    assert not torch.equal(calls[0][2], calls[1][2]) and not torch.equal(calls[1][2], calls[2][2])  # fresh
+    # one evaluation left for two fresh starts: the first gets none, so neither runs
+    calls.clear()
+    monkeypatch.setattr(policy, "_lbfgs", fake_search([9], [5.0]))
+    assert policy.improve(data, starts)["starts"] == 1 and len(calls) == 1
 
 
 def test_a_fresh_rbf_policy_is_not_narrower_than_the_floor() -> None:

@@ -367,14 +367,18 @@ class PILCOPolicy(PlannerPolicy):
     def improve(self, data: Transitions, starts: Tensor) -> dict[str, float]:
         """Optimises the policy on the fitted GP: L-BFGS on the summed expected cost of ``H`` steps.
 
-        The first start is the current policy (a fresh random one the first time), then
-        ``restarts`` fresh random ones; the evaluations and the time budget are shared, and the
-        best policy found is kept. An evaluation that fails (a non-PSD covariance, NaN) counts as
-        an infinite cost.
+        The first start is the current policy (a fresh random one the first time), and its search
+        may use the whole budget of evaluations and time. Up to ``restarts`` fresh random policies
+        are then searched from on what it left, split evenly between them: a search stops early
+        once two L-BFGS steps in a row gain nothing, e.g. in a saturated policy (``u = u_max``
+        everywhere) whose gradient has vanished. A search that needs the whole budget is never cut
+        short for a restart. The best policy found is kept. An evaluation that fails (a non-PSD
+        covariance, NaN) counts as an infinite cost.
 
         Returns:
             ``expected_cost`` (of the kept policy, summed over ``t = 0 .. H``), ``optimisation_s``,
-            ``evaluations``, ``failures``, ``restart_best`` (index of the start that won),
+            ``evaluations``, ``failures``, ``starts`` (searches run), ``restart_best`` (index of
+            the start that won),
             ``first_start_cost`` (the best loss, ``t = 1 .. H``, from the current policy).
 
         Raises:
@@ -390,10 +394,15 @@ class PILCOPolicy(PlannerPolicy):
         best_index = -1
         n_starts = 1 + self.restarts
         for start in range(n_starts):
-            if start > 0:
+            eval_cap, budget_end = self.max_evaluations, t0 + self.time_budget_s
+            if start > 0:  # a fresh start: an even share of what the searches before it left
+                remaining = n_starts - start
+                eval_cap = search.evaluations + (self.max_evaluations - search.evaluations) // remaining
+                now = time.perf_counter()
+                budget_end = now + (budget_end - now) / remaining
+                if eval_cap <= search.evaluations or budget_end <= now:
+                    break
                 self._initialise(data, generator)
-            budget_end = t0 + self.time_budget_s * (start + 1) / n_starts
-            eval_cap = self.max_evaluations * (start + 1) // n_starts
             value = self._lbfgs(mu0, S0, search, budget_end, eval_cap)
             search.restarts.append(value)
             if value < search.best:
@@ -409,7 +418,8 @@ class PILCOPolicy(PlannerPolicy):
         self.last_search = {
             "expected_cost": float(costs.sum()), "optimisation_s": time.perf_counter() - t0,
             "evaluations": float(search.evaluations), "failures": float(search.failures),
-            "restart_best": float(best_index), "first_start_cost": float(search.restarts[0]),
+            "starts": float(len(search.restarts)), "restart_best": float(best_index),
+            "first_start_cost": float(search.restarts[0]),
         }
         self.predicted_costs = costs.detach().clone()
         return dict(self.last_search)
@@ -588,7 +598,8 @@ class PILCO(ModelBasedAlgorithm):
             (``cost``, ``angle_dims``, ``start_mean``, ``start_std``) or to override one.
         max_evaluations: cost-and-gradient evaluations per policy optimisation (all restarts).
         time_budget_s: wall-clock budget of a policy optimisation.
-        restarts: extra optimisations from fresh random policies per episode.
+        restarts: at most this many extra searches per episode from fresh random policies, on
+            the evaluations the current policy's search leaves (see :meth:`PILCOPolicy.improve`).
         include_noise: propagate the GP's noise variances.
         buffer_size, tensorboard_log, verbose, device, seed, threads: as in the other agents.
     """
@@ -633,7 +644,12 @@ class PILCO(ModelBasedAlgorithm):
         # trial_steps, and a checkpointed run resumes at an episode start (the counters at 0)
         if self.trial_steps is not None and self.env is not None and not isinstance(self.env, TrialLimit):
             self.env = TrialLimit(self.env, self.trial_steps)
-        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        with warnings.catch_warnings():
+            # SB3's EvalCallback compares the VecEnv types; the trials' wrapper differs by design
+            # (evaluation runs the env's own episodes)
+            warnings.filterwarnings("ignore", message="Training and eval env are not of the same type")
+            return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name,
+                                        progress_bar)
 
     def _sample_action(self, learning_starts: int, action_noise: Any = None,
                        n_envs: int = 1) -> tuple[np.ndarray, np.ndarray]:

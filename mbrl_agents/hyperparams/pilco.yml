@@ -5,6 +5,11 @@
 # are 2-5 minutes per episode there. See results/pilco/README.md.
 # No `default` entry: an env without a shipped task needs its own cost (`task`), and the
 # constructor's defaults are the fallback.
+# restarts: 1 everywhere (the constructor's default): a fresh random policy is searched from only
+# on the evaluations that the current policy's search leaves when it gets stuck. Without it the
+# swing-up's seed 1 stayed in a saturated policy (u = -3 N m everywhere, expected cost 102.8 of
+# 121 after every episode). Splitting every budget evenly between the two starts instead rescued
+# that seed but cost the cart-pole's seed 1 its swing-up (-15.6 after 320 steps, threshold -14.0).
 mbrl/CartPoleSwingUp-v0:
   # pilco-matlab's cartPole settings (dt = 0.1, one random episode, RBF policy), with a horizon of
   # 3 s instead of its 4 s (a quarter less per evaluation; the swing-up itself takes under 2 s),
@@ -16,7 +21,7 @@ mbrl/CartPoleSwingUp-v0:
   n_random: 1
   max_evaluations: 150
   time_budget_s: 300.0
-  restarts: 0
+  restarts: 1
   gp: {max_points: 150, inducing_points: 100}
 mbrl/PendulumSwingUp-v0:
   # Per-env settings, measured: the lecture's motor (3 N m < m g l) needs several swings. The tip
@@ -25,9 +30,7 @@ mbrl/PendulumSwingUp-v0:
   # optimised trials instead of 1 and 2. Probes on seed 0 (results/pilco/README.md, History): with
   # H = 80 (4 s) and 80-step trials the policy swung up by 4 s and fell at the horizon's end
   # (-1180 at 480 steps); H = 120 holds the pendulum up for longer. These settings, 3 seeds: the
-  # threshold at 400, never, 400 steps. Seed 1's first search ended in a saturated policy (u = -3
-  # everywhere, no gradient through the squashing); restarts: 1 solved it at 400 in a probe, but
-  # the table's runs used restarts: 0, kept here until all seeds are re-run with it.
+  # 0.9 score at 400, 600 and 400 steps (seed 1 through a restart).
   horizon: 120
   trial_steps: 120
   controller: rbf
@@ -35,7 +38,7 @@ mbrl/PendulumSwingUp-v0:
   n_random: 1
   max_evaluations: 100
   time_budget_s: 600.0
-  restarts: 0
+  restarts: 1
   task: {cost_width: 1.0}
   gp: {max_points: 200, inducing_points: 100}
 Pendulum-v1:
@@ -45,5 +48,5 @@ Pendulum-v1:
   n_random: 1
   max_evaluations: 100
   time_budget_s: 300.0
-  restarts: 0
+  restarts: 1
   gp: {max_points: 200, inducing_points: 100}
