@@ -172,6 +172,7 @@ def test_fresh_starts_run_only_on_what_the_current_search_leaves(monkeypatch: py
     assert [(c[0], c[1]) for c in calls] == [(0, 10), (4, 7), (7, 10)]
     assert out["starts"] == 3 and out["restart_best"] == 1 and out["first_start_cost"] == 5.0
     assert not torch.equal(calls[0][2], calls[1][2]) and not torch.equal(calls[1][2], calls[2][2])  # fresh
+    assert torch.equal(policy.controller.targets.detach(), calls[1][2])  # the winner is kept
     # one evaluation left for two fresh starts: the first gets none, so neither runs
     calls.clear()
     monkeypatch.setattr(policy, "_lbfgs", fake_search([9], [5.0]))
