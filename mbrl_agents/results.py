@@ -18,8 +18,9 @@ import numpy as np
 #: Files that ``scripts/compare.py report`` writes next to the summaries (not summaries themselves).
 REPORT_FILES = frozenset({"normalisation.json", "sweep.json", "stats.json"})
 #: Prefixes of other scripts' reference files kept next to the summaries
-#: (``scripts/oracle_same_starts.py``, ``scripts/ball_paddle_demo.py``, ``scripts/ball_paddle_gif.py``).
-REFERENCE_PREFIXES = ("oracle_same_starts_", "scripted_", "learned_vs_scripted")
+#: (``scripts/oracle_same_starts.py``, ``scripts/ball_paddle_demo.py``, ``scripts/ball_paddle_gif.py``,
+#: ``scripts/idp_exact_mpc.py``).
+REFERENCE_PREFIXES = ("oracle_same_starts_", "scripted_", "learned_vs_scripted", "idp_exact_mpc")
 
 REQUIRED_KEYS = (
     "algo", "env", "seed", "total_timesteps", "wall_time_s", "eval", "final_return_mean",
