@@ -82,7 +82,12 @@ class ExactIDP:
                 0.6 * torch.cos(q1) + 0.6 * torch.cos(q1 + q2))
 
     def smooth_cost(self, x: Tensor, u: Tensor) -> Tensor:
-        """Minus the env's reward of being in ``x`` (alive), ``(...)``."""
+        """Minus the env's reward of being in ``x`` (alive), ``(...)``.
+
+        The terms of ``envs.gym_tasks.inverted_double_pendulum`` (tested against ``env.step``), on
+        the state rather than the observation, and without its alive indicator, whose jump at
+        ``y_tip = 1`` would break iLQR's finite differences.
+        """
         xt, yt = self.tip(x)
         return -(10.0 - 0.01 * xt**2 - (yt - 2.0) ** 2 - (1e-3 * x[..., 5] ** 2 + 5e-3 * x[..., 6] ** 2))
 

@@ -1,9 +1,10 @@
 """Where a PILCO policy evaluation spends its time: one moment-matched trajectory and its gradient.
 
 Builds the agent with an env's shipped settings (``hyperparams/pilco.yml``), collects its random
-episodes (``n_random`` of them, no optimisation), fits the GP and times the evaluation that L-BFGS
-repeats (the trajectory's expected cost and ``backward()``), forward alone and with the gradient;
-``--profile`` adds torch's operator table and cProfile's function table.
+episodes (``n_random`` of them; the GP is fitted when the last one ends, and the policy search
+then is cut to one evaluation: the timing needs a fitted GP, not an optimised policy) and times the
+evaluation that L-BFGS repeats (the trajectory's expected cost and ``backward()``), forward alone
+and with the gradient; ``--profile`` adds torch's operator table and cProfile's function table.
 
     OMP_NUM_THREADS=1 python scripts/profile_pilco.py --env mbrl/PendulumSwingUp-v0 --profile
 """
@@ -14,8 +15,6 @@ import argparse
 import cProfile
 import io
 import pstats
-import statistics
-import time
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -25,6 +24,7 @@ import envs  # noqa: F401  (registers the mbrl/ envs)
 from mbrl_agents.agents.base import buffer_transitions
 from mbrl_agents.agents.pilco import PILCO
 from mbrl_agents.algos import default_hyperparams, get_algo
+from mbrl_agents.bench.harness import median_time
 
 
 def main() -> None:
@@ -37,17 +37,16 @@ def main() -> None:
     torch.set_num_threads(1)
     shipped = default_hyperparams(get_algo("pilco"), args.env)
     settings = {k: v for k, v in shipped.items() if k != "n_timesteps"}
-    settings["n_random"] = args.random_episodes
+    settings.update(n_random=args.random_episodes, max_evaluations=1)
     agent = PILCO(args.env, seed=0, **settings)
     episode = agent.trial_steps or gym.spec(args.env).max_episode_steps
     assert episode is not None, f"{args.env} has no episode length; PILCO learns from episodes"
     steps = args.random_episodes * episode
-    agent.learn(steps)  # random episodes only: the first optimisation comes after the last of them
+    agent.learn(steps)  # the random episodes; the GP is fitted on all of them at the last one's end
     assert agent.replay_buffer is not None
     policy = agent.policy
     data = buffer_transitions(agent.replay_buffer, agent.action_space)  # type: ignore[arg-type]
     starts = agent._buffer_starts(len(data))
-    policy.fit(data)
     mu0, S0 = policy.start_distribution(data, starts)
 
     def forward() -> None:
@@ -64,13 +63,7 @@ def main() -> None:
     print(f"{args.env}: H = {policy.horizon}, GP support {tuple(support)}, {len(data)} transitions, 1 thread")
     timings: dict[str, Callable[[], None]] = {"forward": forward, "forward + gradient": with_gradient}
     for name, fn in timings.items():
-        fn()
-        times = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-        ms = 1e3 * statistics.median(times)
+        ms = 1e3 * median_time(fn, args.repeats)
         print(f"{name}: {ms:.0f} ms per trajectory, {ms / policy.horizon:.2f} ms per step")
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
