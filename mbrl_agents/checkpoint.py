@@ -29,7 +29,7 @@ import json
 import random
 import shutil
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -272,10 +272,13 @@ class CheckpointOnRollout(BaseCallback):
         eval_env: the evaluation VecEnv.
         callbacks: the run's other callbacks (their counters are saved too).
         last: the step of the last checkpoint (a resumed run's).
+        wall_time_s: a callable giving the run's wall time so far (s), kept in each checkpoint
+            (``extra["wall_time_s"]``) so that a resumed run's summary counts the time before the
+            interruption too; None keeps none.
     """
 
     def __init__(self, folder: str | Path, freq: int, eval_env: VecEnv, callbacks: Sequence[BaseCallback],
-                 last: int = 0) -> None:
+                 last: int = 0, wall_time_s: Callable[[], float] | None = None) -> None:
         super().__init__()
         if freq < 1:
             raise ValueError(f"checkpoint freq must be >= 1, got {freq}")
@@ -283,6 +286,7 @@ class CheckpointOnRollout(BaseCallback):
         self.others = list(callbacks)
         self.last = int(last)
         self.saved = 0
+        self.wall_time_s = wall_time_s
 
     def _on_rollout_start(self) -> None:
         model = self.model
@@ -295,8 +299,10 @@ class CheckpointOnRollout(BaseCallback):
         recorders = [_recorder(e) for e in _dummy(venv).envs]
         if any(r is None or not r.at_start for r in recorders):
             return
-        save_checkpoint(self.folder, model, self.eval_env, self.others,
-                        {"last_checkpoint": int(model.num_timesteps)})
+        extra: dict[str, Any] = {"last_checkpoint": int(model.num_timesteps)}
+        if self.wall_time_s is not None:
+            extra["wall_time_s"] = round(float(self.wall_time_s()), 3)
+        save_checkpoint(self.folder, model, self.eval_env, self.others, extra)
         self.last = model.num_timesteps
         self.saved += 1
 

@@ -337,7 +337,8 @@ def train(config: TrainConfig) -> dict[str, Any]:
         "final_return_std"}``; also written to ``config.json_summary`` when set. An env that names
         per-episode ``info`` counts in ``metadata["episode_metrics"]`` (BallPaddle: ``bounces``)
         adds ``eval[]["<key>"]`` (per episode), ``eval[]["<key>_mean"]`` and
-        ``"final_<key>_mean"``, and ``eval/<key>`` to TensorBoard.
+        ``"final_<key>_mean"``, and ``eval/<key>`` to TensorBoard. ``wall_time_s`` of a resumed
+        run counts its time up to the checkpoint it resumed from as well (kept in the checkpoint).
 
     Raises:
         ConfigError: for an unknown algo or env id or a bad hyper-parameter.
@@ -358,15 +359,19 @@ def train(config: TrainConfig) -> dict[str, Any]:
             callback_after_eval=_PrintEval(config.verbose),
         )
         callbacks: list[BaseCallback] = [save_cfg, eval_cb, _PrintEpisodes(config.verbose)]
-        resumed, last_checkpoint = False, 0
+        resumed, last_checkpoint, before = False, 0, 0.0
         if config.resume and config.checkpoint_dir and has_checkpoint(config.checkpoint_dir):
             model, extra = load_checkpoint(config.checkpoint_dir, model, run.eval_env, callbacks)
             resumed, last_checkpoint = True, int(extra["last_checkpoint"])
+            # the wall time up to the checkpoint (what came after it, until the interruption, is
+            # done again); 0 for a checkpoint written before it was kept
+            before = float(extra.get("wall_time_s", 0.0))
             if config.verbose:
                 print(f"resumed from {config.checkpoint_dir} at {model.num_timesteps} steps", flush=True)
         if config.checkpoint_dir and run.total_timesteps > 0:
             callbacks.append(CheckpointOnRollout(config.checkpoint_dir, config.checkpoint_freq, run.eval_env,
-                                                 list(callbacks), last_checkpoint))
+                                                 list(callbacks), last_checkpoint,
+                                                 wall_time_s=lambda: before + time.perf_counter() - start))
         remaining = run.total_timesteps - (model.num_timesteps if resumed else 0)
         if remaining > 0:
             model.learn(
@@ -405,7 +410,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
         "env": env_label(config.env, config.env_kwargs),  # the id, with its arguments if any
         "seed": config.seed,
         "total_timesteps": int(run.total_timesteps),
-        "wall_time_s": round(time.perf_counter() - start, 3),
+        "wall_time_s": round(before + time.perf_counter() - start, 3),
         "eval": records,
         "final_return_mean": records[-1]["return_mean"],
         "final_return_std": records[-1]["return_std"],

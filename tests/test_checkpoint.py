@@ -59,9 +59,16 @@ def kill_after_first_checkpoint_and_resume(name: str, out: Path) -> None:
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (out / "b.json").exists()
-    assert json.loads((checkpoint / "state.json").read_text())["num_timesteps"] == 200
+    state = json.loads((checkpoint / "state.json").read_text())
+    assert state["num_timesteps"] == 200
+    before = state["extra"]["wall_time_s"]  # the killed run's time up to its checkpoint
+    assert before > 0
+    t0 = time.monotonic()
     subprocess.run(command(name, out, "tb_b", "b.json", checkpoint), env=env, check=True, timeout=600)
+    resumed_s = time.monotonic() - t0
     a, b = (json.loads((out / f).read_text()) for f in ("a.json", "b.json"))
+    # the resumed run's wall time counts the time before the interruption too (up to the checkpoint)
+    assert before < b["wall_time_s"] < before + resumed_s
     a.pop("wall_time_s"), b.pop("wall_time_s")
     for search in (*a.get("pilco_searches", ()), *b.get("pilco_searches", ())):
         search.pop("optimisation_s")  # wall-clock, like wall_time_s

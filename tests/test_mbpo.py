@@ -129,6 +129,21 @@ def test_save_load_restores_schedules_and_policy_classes(tmp_path: Path) -> None
         _tiny(policy_kwargs={"net_arch": [8], "features_extractor_kwargs": {"f": object()}})
 
 
+def test_adam_is_fused_by_default_and_plain_on_request(tmp_path: Path) -> None:
+    def fused(model: MBPO) -> list[bool | None]:
+        return [opt.param_groups[0]["fused"] for opt in (model.actor.optimizer, model.critic.optimizer)]
+
+    model = _tiny(device="cpu")
+    assert fused(model) == [True, True]
+    model.learn(110)  # updates run through the fused kernel
+    model.save(tmp_path / "m")
+    assert fused(MBPO.load(tmp_path / "m", env="Pendulum-v1", device="cpu")) == [True, True]
+    plain_adam = _tiny(device="cpu", policy_kwargs={"net_arch": [32, 32], "optimizer_kwargs": {}})
+    assert fused(plain_adam) == [None, None]
+    other = _tiny(device="cpu", policy_kwargs={"net_arch": [32, 32], "optimizer_class": torch.optim.RMSprop})
+    assert "fused" not in other.policy_kwargs.get("optimizer_kwargs", {})
+
+
 class _Evil:
     """Creates a file when unpickled."""
 
