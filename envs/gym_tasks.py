@@ -10,7 +10,7 @@ in ``tests/test_gym_tasks.py``). Signatures:
 - ``InvertedDoublePendulum-v5``: alive bonus − tip distance − joint speeds, of ``next_obs``;
   terminated when the tip is at most 1 m high. Agrees to ~1e-4 (below), for hinge speeds within
   the observation's clip of ±10 rad/s.
-- ``Reacher-v5``: −‖fingertip − target‖ − 0.1‖a‖², of ``next_obs``; never terminates. Exact
+- ``Reacher-v5``: −‖fingertip − target‖ − ‖a‖² (weights 1 and 1), of ``next_obs``; never terminates. Exact
   (target and fingertip share a height, so the observed xy difference is the distance).
 - ``Pusher-v5``: −‖object − goal‖ − 0.5‖object − tips‖ − 0.1‖a‖², of ``next_obs``; never
   terminates. Exact.

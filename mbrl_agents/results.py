@@ -19,8 +19,9 @@ import numpy as np
 REPORT_FILES = frozenset({"normalisation.json", "sweep.json", "stats.json"})
 #: Prefixes of other scripts' reference files kept next to the summaries
 #: (``scripts/oracle_same_starts.py``, ``scripts/ball_paddle_demo.py``, ``scripts/ball_paddle_gif.py``,
-#: ``scripts/idp_exact_mpc.py``).
-REFERENCE_PREFIXES = ("oracle_same_starts_", "scripted_", "learned_vs_scripted", "idp_exact_mpc")
+#: ``scripts/exact_mpc.py``).
+REFERENCE_PREFIXES = ("oracle_same_starts_", "scripted_", "learned_vs_scripted", "idp_exact_mpc",
+                      "reacher_exact_mpc", "swingup_exact_mpc")
 
 REQUIRED_KEYS = (
     "algo", "env", "seed", "total_timesteps", "wall_time_s", "eval", "final_return_mean",

@@ -46,8 +46,10 @@ def test_the_rules() -> None:
 def test_envs_with_an_entry_keep_it_and_others_get_derived_settings() -> None:
     pets = get_algo("pets")
     assert "_auto" not in default_hyperparams(pets, "mbrl/PendulumSwingUp-v0")
-    derived = default_hyperparams(pets, "Reacher-v5")
-    assert derived["_auto"]["obs_dim"] == 10
+    derived = default_hyperparams(pets, "Pusher-v5")
+    assert derived["_auto"]["obs_dim"] == 23
+    reacher = default_hyperparams(pets, "Reacher-v5")  # an entry of its own (a per-env setting)
+    assert "_auto" not in reacher and reacher["planner_config"] == {"init_std": 0.1}
     # the env's kwargs reach the facts (HalfCheetah with x in the observation has 18 dims)
     cheetah = default_hyperparams(pets, "HalfCheetah-v5",
                                   {"exclude_current_positions_from_observation": False})
@@ -60,9 +62,9 @@ def test_envs_with_an_entry_keep_it_and_others_get_derived_settings() -> None:
 
 
 def test_train_builds_the_agent_from_derived_settings() -> None:
-    run = prepare(TrainConfig(algo="pets", env="Reacher-v5", total_timesteps=10))
+    run = prepare(TrainConfig(algo="pets", env="Pusher-v5", total_timesteps=10))
     assert run.model.policy.horizon == 40
-    assert run.resolved["resolved_hyperparams"]["_auto"]["dt"] == pytest.approx(0.02)
+    assert run.resolved["resolved_hyperparams"]["_auto"]["dt"] == pytest.approx(0.05)
     assert run.model.policy.ensemble.config.warm_start
 
 

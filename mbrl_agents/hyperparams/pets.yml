@@ -54,3 +54,30 @@ mbrl/BallPaddle-v0: &ball_paddle
 mbrl/BallPaddle-v0@action_mode=torque: *ball_paddle
 mbrl/BallPaddle-v0@action_mode=joint_acc: *ball_paddle
 mbrl/BallPaddle-v0@action_mode=opspace_acc: *ball_paddle
+# Reacher-v5: a per-env setting (the automatic ones otherwise). Its reward charges ||a||^2 at full
+# weight (1) beside the fingertip's distance, so the planner's sampling noise in the executed
+# actions costs more than a slow reach. iCEM on MuJoCo's exact dynamics (scripts/exact_mpc.py
+# --env Reacher-v5; results/mujoco/reacher_exact_mpc.json, mean of 3 episodes): the automatic
+# horizon 40 with init_std 0.5 (of the half-width) returned -9.9; horizon 15 with 0.5 -6.3, with
+# 0.25 -4.3 (the elites' mean executed), 0.1 -4.0 (-3.9 with the mean) and 0.05 -4.0; horizons 10
+# and 40 at 0.1, -6.0 and -4.2; a 3x larger planner (300 x 5) at 0.1, -3.7. So: horizon 15
+# (0.3 s) and init_std 0.1, iCEM's best sample executed as everywhere else.
+Reacher-v5:
+  horizon: 15
+  population: 100
+  iterations: 3
+  particles: 5
+  planner_config:
+    init_std: 0.1
+  learning_starts: 50
+  refit_every: 50
+  ensemble:
+    members: 5
+    hidden: [64, 64, 64]
+    batch_size: 32
+    epochs: 200
+    patience: 20
+    min_logvar_init: -15.0
+    warm_start: true
+    warm_steps: 150
+    warm_after: 1000
