@@ -145,9 +145,9 @@ class ExactReacher(ExactMuJoCo):
         return torch.hypot(fx - x[..., 3], fy - x[..., 4])
 
     def cost(self, x: Tensor, u: Tensor) -> Tensor:
-        """Minus the env's reward (weights 1 and 1), the distance taken at ``x_t``: a shift by one
-        step of the env's (it scores the distance after the step), which the plan's fixed
-        first state makes irrelevant to the choice of actions."""
+        """Minus the env's reward (weights 1 and 1), but the distance taken at ``x_t`` where the
+        env scores it after the step, at ``x_t+1``: over a plan this adds the first state's
+        distance (a constant of the plan) and leaves out the last state's."""
         return self.distance(x) + (u * u).sum(-1)
 
 
