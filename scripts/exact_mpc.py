@@ -42,6 +42,7 @@ from mujoco import rollout as mj_rollout
 from torch import Tensor
 
 import envs  # noqa: F401  (registers the mbrl/ envs)
+from envs.gym_models import env_model
 from mbrl_agents.control import ICEMConfig, ILQRConfig, icem, ilqr
 
 #: (horizon, population, iterations, beta, init_std, return_best) per env, ``init_std`` as a
@@ -151,32 +152,30 @@ class ExactReacher(ExactMuJoCo):
         return self.distance(x) + (u * u).sum(-1)
 
 
-class ExactSwingUp:
-    """``mbrl/PendulumSwingUp-v0`` (not MuJoCo): its own batched dynamics and reward on the state
-    ``[phi, phi_dot]`` (``envs.pendulum_swingup``), for comparison with the MuJoCo tasks."""
-
-    m = 1
+class ExactEnvModel:
+    """An env that exports its exact batched model (:func:`envs.gym_models.env_model`: our
+    ``mbrl/`` envs, ``Pendulum-v1``) on its state ``env.unwrapped.state``; used for
+    ``mbrl/PendulumSwingUp-v0``, for comparison with the MuJoCo tasks."""
 
     def __init__(self, env: gym.Env) -> None:
-        from envs import pendulum_swingup
-
-        self.env_module = pendulum_swingup
+        self.model = env_model(env)
+        self.m = int(self.model.action_low.size)
 
     def state(self, env: gym.Env) -> Tensor:
-        """The env's current state ``(2,)``."""
+        """The env's current state."""
         return torch.as_tensor(np.asarray(env.unwrapped.state), dtype=torch.float64)  # type: ignore[attr-defined]
 
     def step(self, x: Tensor, u: Tensor) -> Tensor:
-        """``(..., 2), (..., 1) -> (..., 2)``."""
-        return self.env_module.dynamics(x, u)  # type: ignore[no-any-return]
+        """The model's dynamics."""
+        return self.model.dynamics(x, u)
 
     def cost(self, x: Tensor, u: Tensor) -> Tensor:
-        """Minus the env's reward."""
-        return -self.env_module.reward(x, u)  # type: ignore[no-any-return]
+        """Minus the model's reward."""
+        return -self.model.reward(x, u)
 
 
 EXACT: dict[str, Any] = {"InvertedDoublePendulum-v5": ExactIDP, "Reacher-v5": ExactReacher,
-                         "mbrl/PendulumSwingUp-v0": ExactSwingUp}
+                         "mbrl/PendulumSwingUp-v0": ExactEnvModel}
 
 
 def _episode(env_id: str, plan: Any, horizon: int, steps: int, seed: int) -> tuple[int, float, float]:

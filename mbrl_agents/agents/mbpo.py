@@ -38,7 +38,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, TrainFreq
-from stable_baselines3.common.utils import LinearSchedule
+from stable_baselines3.common.utils import LinearSchedule, get_device
 from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.sac.policies import SACPolicy
 from torch import Tensor, nn
@@ -125,8 +125,6 @@ def _fused_adam(policy_kwargs: dict[str, Any] | None, device: torch.device | str
     arithmetic in one kernel per parameter group instead of a dozen small ops per tensor: 12 %
     less time per ``train(20)`` on InvertedDoublePendulum's 256 x 256 SAC (2 cores, one thread).
     """
-    from stable_baselines3.common.utils import get_device
-
     kwargs = dict(policy_kwargs or {})
     adam = kwargs.get("optimizer_class", torch.optim.Adam) is torch.optim.Adam
     if "optimizer_kwargs" in kwargs or not adam or get_device(device).type not in ("cpu", "cuda"):
