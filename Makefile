@@ -9,7 +9,7 @@ export OMP_NUM_THREADS ?= 1
 export OPENBLAS_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 
-.PHONY: install train test test-slow lint bench clean
+.PHONY: install train test test-slow lint bench report clean
 
 install: $(STAMP)
 
@@ -38,6 +38,13 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) scripts/bench.py
+
+# The README's headline: one table, the score statistics and one figure per env, from the JSON
+# summaries of every results folder (results/headline, and the README's results:headline block).
+HEADLINE := results/baselines results/mbrl results/mbpo results/pilco results/cartpole results/mujoco \
+	results/ball_paddle results/auto
+report: $(STAMP)
+	$(PY) scripts/compare.py report $(HEADLINE) --out results/headline --readme README.md
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

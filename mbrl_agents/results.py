@@ -21,7 +21,7 @@ REPORT_FILES = frozenset({"normalisation.json", "sweep.json", "stats.json"})
 #: (``scripts/oracle_same_starts.py``, ``scripts/ball_paddle_demo.py``, ``scripts/ball_paddle_gif.py``,
 #: ``scripts/exact_mpc.py``).
 REFERENCE_PREFIXES = ("oracle_same_starts_", "scripted_", "learned_vs_scripted", "idp_exact_mpc",
-                      "reacher_exact_mpc", "swingup_exact_mpc")
+                      "reacher_exact_mpc", "swingup_exact_mpc", "cartpole_exact_mpc")
 
 REQUIRED_KEYS = (
     "algo", "env", "seed", "total_timesteps", "wall_time_s", "eval", "final_return_mean",
@@ -298,7 +298,7 @@ def plot_env(summaries: Sequence[Mapping[str, Any]], env: str, path: str | Path,
     """
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6.5, 4.2))
+    fig = Figure(figsize=(8.5, 4.2))
     ax = fig.add_subplot()
     for (algo, e), runs in sorted(group(summaries).items()):
         if e != env:
@@ -323,11 +323,11 @@ def plot_env(summaries: Sequence[Mapping[str, Any]], env: str, path: str | Path,
     ax.set_xlabel("env steps (log)")
     ax.set_ylabel("eval return: median, IQR over seeds")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
+    # outside the axes: the model-based curves sit in the top-left corner where "best" would put it
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    fig.savefig(out, dpi=110, bbox_inches="tight")
     return out
 
 

@@ -17,10 +17,13 @@ The sweep itself is :mod:`mbrl_agents.comparison.sweep`: bad algos, envs and bud
 results folder that holds a run with other settings, are refused before anything runs. A run whose
 summary already exists is skipped (interrupt and restart freely); ``--force`` reruns.
 ``report`` writes ``summary.csv``, ``curves.png``, one ``curves_<env>.png`` per env (log axis,
-median and interquartile band, oracle and random lines), ``stats.json`` / ``aggregate.png`` (IQM
-and friends of the normalised scores, with the ``compare`` extra) and ``README.md`` into the folder,
-and the table into the project README between ``<!-- results:<folder name>:start/end -->`` markers
-if present.
+median and interquartile band, oracle and random lines), ``stats.json`` with ``aggregate.png``,
+``performance_profile.png``, ``probability_of_improvement.png`` (each model-based algo against SAC)
+and ``sample_efficiency.png`` (IQM against env steps) of the normalised scores (with the ``compare``
+extra), and ``README.md`` into the folder, and the table into the project README between
+``<!-- results:<folder name>:start/end -->`` markers if present. A combined report (several
+folders, ``--out``) is the headline: its statistics and figures go into the README block too
+(``make report`` writes ``results/headline`` from every results folder).
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -179,9 +184,15 @@ def report(args: argparse.Namespace) -> int:
     target.write_text(keep_history(target.read_text() if target.exists() else None, generated))
     readme = Path(args.readme)
     if readme.exists():
+        block = table
+        if sources != [folder]:
+            # a combined report is the headline: its statistics and figures go into the README too
+            where = Path(os.path.relpath(folder.resolve(), readme.resolve().parent)).as_posix()
+            block += re.sub(r"\]\(([^)/]+\.png)\)", lambda m: f"]({where}/{m.group(1)})",
+                            statistics + "".join(f"\n![{p.stem}]({p.name})\n" for p in figures))
         text = readme.read_text()
         try:
-            readme.write_text(replace_between_markers(text, f"results:{folder.name}", table))
+            readme.write_text(replace_between_markers(text, f"results:{folder.name}", block))
         except ValueError:
             pass
     print(table)

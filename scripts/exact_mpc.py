@@ -14,16 +14,18 @@ env's reward written on the state. Each setting plans episodes from ``reset(seed
   termination penalty to keep the tip high), re-planned every step from the shifted previous plan.
 - ``Reacher-v5``: the fingertip's distance to the target plus ``||a||^2`` (the env's weights, 1
   and 1); 50-step episodes (the env's own).
-- ``mbrl/PendulumSwingUp-v0`` (for comparison: not MuJoCo, its own batched dynamics and reward);
-  200-step episodes.
+- ``mbrl/PendulumSwingUp-v0`` and ``mbrl/CartPoleSwingUp-v0`` (for comparison: not MuJoCo, their
+  own batched dynamics and reward); 200- and 40-step episodes.
 
     OMP_NUM_THREADS=1 python scripts/exact_mpc.py --out results/mujoco/idp_exact_mpc.json
     OMP_NUM_THREADS=1 python scripts/exact_mpc.py --env Reacher-v5 --episodes 3 \
         --out results/mujoco/reacher_exact_mpc.json
     OMP_NUM_THREADS=1 python scripts/exact_mpc.py --env mbrl/PendulumSwingUp-v0 --episodes 3 \
         --out results/mujoco/swingup_exact_mpc.json
+    OMP_NUM_THREADS=1 python scripts/exact_mpc.py --env mbrl/CartPoleSwingUp-v0 --episodes 3 \
+        --out results/cartpole/cartpole_exact_mpc.json
 
-Slow (0.1-2.5 s per decision): it is a diagnostic, not a benchmark.
+Slow (0.1-5 s per decision): it is a diagnostic, not a benchmark.
 """
 
 from __future__ import annotations
@@ -65,6 +67,11 @@ SETTINGS: dict[str, tuple[tuple[int, int, int, float, float, bool], ...]] = {
     ),
     "mbrl/PendulumSwingUp-v0": (  # the automatic settings (horizon 40, red noise), three stds
         (40, 100, 3, 2.0, 0.5, True), (40, 100, 3, 2.0, 0.25, True), (40, 100, 3, 2.0, 0.1, True),
+    ),
+    "mbrl/CartPoleSwingUp-v0": (  # the automatic settings (horizon 20 of its 40-step episode), then
+        # longer horizons and the smaller spread
+        (20, 100, 3, 2.0, 0.5, True), (30, 100, 3, 2.0, 0.5, True), (40, 100, 3, 2.0, 0.5, True),
+        (20, 100, 3, 2.0, 0.25, True), (30, 100, 3, 2.0, 0.25, True),
     ),
 }
 #: (horizon, iterations per re-plan) of the iLQR rows (IDP only); the first plan of an episode,
@@ -155,7 +162,7 @@ class ExactReacher(ExactMuJoCo):
 class ExactEnvModel:
     """An env that exports its exact batched model (:func:`envs.gym_models.env_model`: our
     ``mbrl/`` envs, ``Pendulum-v1``) on its state ``env.unwrapped.state``; used for
-    ``mbrl/PendulumSwingUp-v0``, for comparison with the MuJoCo tasks."""
+    ``mbrl/PendulumSwingUp-v0`` and ``mbrl/CartPoleSwingUp-v0``, for comparison with the MuJoCo tasks."""
 
     def __init__(self, env: gym.Env) -> None:
         self.model = env_model(env)
@@ -175,7 +182,7 @@ class ExactEnvModel:
 
 
 EXACT: dict[str, Any] = {"InvertedDoublePendulum-v5": ExactIDP, "Reacher-v5": ExactReacher,
-                         "mbrl/PendulumSwingUp-v0": ExactEnvModel}
+                         "mbrl/PendulumSwingUp-v0": ExactEnvModel, "mbrl/CartPoleSwingUp-v0": ExactEnvModel}
 
 
 def _episode(env_id: str, plan: Any, horizon: int, steps: int, seed: int) -> tuple[int, float, float]:

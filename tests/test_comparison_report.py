@@ -8,7 +8,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from mbrl_agents.comparison.report import env_figures, normalised_final_scores, score_statistics
+from mbrl_agents.comparison.report import (
+    checkpoint_scores,
+    env_figures,
+    normalised_final_scores,
+    score_statistics,
+    scored_tasks,
+)
 from mbrl_agents.results import markdown_table, speedups, steps_to_threshold
 
 REFS = {"E": {"random": -100.0, "oracle": 0.0, "oracle_algo": "ilqr-oracle"}}
@@ -50,12 +56,44 @@ def test_normalised_scores_use_the_shared_seeds_and_leave_the_references_out() -
     np.testing.assert_allclose(scores["sac"][:, 0], [0.95, 0.95])
 
 
+def test_the_statistics_compare_the_env_set_most_algos_share() -> None:
+    refs = {**REFS, "F": {"random": -100.0, "oracle": 0.0, "oracle_algo": "ilqr-oracle"}}
+    data = sweep() + [summary("td3", s, [(1000, -60.0)]) for s in range(3)]
+    data += [summary("pets", s, [(100, -40.0)], env="F") for s in range(3)]
+    # {E}: pets, sac, td3 (3 pairs) beats {E, F}: pets alone (2 pairs)
+    assert scored_tasks(data, refs) == (["pets", "sac", "td3"], ["E"])
+    data += [summary("sac", s, [(1000, -30.0)], env="F") for s in range(3)]
+    assert scored_tasks(data, refs) == (["pets", "sac"], ["E", "F"])  # 4 pairs against 3
+    scores, envs = normalised_final_scores(data, refs)
+    assert envs == ["E", "F"] and set(scores) == {"pets", "sac"}
+    np.testing.assert_allclose(scores["pets"][:, 1], [0.6, 0.6, 0.6])
+    assert scored_tasks(data, {}) == ([], [])
+
+
+def test_checkpoint_scores_take_each_run_s_last_evaluation_before_the_checkpoint() -> None:
+    steps, scores = checkpoint_scores(sweep(), REFS, "pets", ["E"], [0, 1, 2])
+    assert steps.tolist() == [100, 200, 500, 800]  # both ends and the 1-2-5 steps between
+    np.testing.assert_allclose(scores[:, 0, :], [[0.5, 0.5, 0.90, 0.92], [0.5, 0.5, 0.89, 0.92],
+                                                 [0.5, 0.5, 0.88, 0.92]])
+    late = [summary("pets", 0, [(900, -1.0)])] + [s for s in sweep() if s["algo"] == "pets" and s["seed"]]
+    steps, scores = checkpoint_scores(late, REFS, "pets", ["E"], [0, 1, 2])
+    assert steps.tolist() == [] and scores.shape == (3, 1, 0)  # seed 0 evaluates after the others end
+
+
 def test_score_statistics_and_figures(tmp_path: Path) -> None:
     pytest.importorskip("rliable")
     markdown, data = score_statistics(sweep(), REFS, tmp_path, reps=200)
     assert "| pets |" in markdown and "IQM" in markdown
     assert data["algos"]["pets"]["iqm"]["point"] == pytest.approx(0.92)
-    assert (tmp_path / "aggregate.png").stat().st_size > 0
+    # every pets run (0.92) is below every sac run (0.95): P(pets > sac) = 0, whatever the resample
+    poi = data["probability_of_improvement_over_sac"]
+    assert set(poi) == {"pets"} and poi["pets"]["point"] == 0.0 and poi["pets"]["high"] == 0.0
+    assert "| pets | 0.00 [0.00, 0.00] |" in markdown
+    curve = data["sample_efficiency"]["pets"]
+    assert curve["steps"] == [100, 200, 500, 800]
+    np.testing.assert_allclose(curve["iqm"], [0.5, 0.5, 0.89, 0.92])  # 3 runs x 1 env: IQM = the mean
+    for name in ("aggregate", "performance_profile", "probability_of_improvement", "sample_efficiency"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 0, name
     paths = env_figures(sweep(), tmp_path, REFS, {"E": -15.0})
     assert [p.name for p in paths] == ["curves_E.png"] and paths[0].stat().st_size > 0
     assert score_statistics(sweep(), {}, None) == ("", {})  # no references: nothing to say
@@ -80,6 +118,13 @@ def test_compare_report_combines_folders_and_skips_its_own_files(tmp_path: Path)
         assert proc.returncode == 0, proc.stderr
     text = (out / "README.md").read_text()
     assert "| pets | `E` |" in text and "| sac | `E` |" in text and "curves_E.png" in text
+    # the project README's block of a combined report carries its figures, linked from the README
+    readme = tmp_path / "README.md"
+    readme.write_text("# p\n\n<!-- results:headline:start -->\n<!-- results:headline:end -->\n")
+    proc = subprocess.run(cmd[:-1] + [str(readme)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    block = readme.read_text()
+    assert "| pets | `E` |" in block and "![curves_E](headline/curves_E.png)" in block
     alone = subprocess.run(cmd[:5] + ["--readme", str(tmp_path / "none.md")], capture_output=True, text=True)
     assert alone.returncode == 2 and "--out" in alone.stderr
 

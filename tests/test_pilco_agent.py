@@ -256,9 +256,20 @@ class _Unbounded(gym.Env[np.ndarray, np.ndarray]):
         return np.zeros(2), 0.0, False, False, {}
 
 
+class _ImageObs(_Unbounded):
+    observation_space = spaces.Box(0, 255, (8, 8, 3), np.uint8)  # type: ignore[assignment]
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float64)
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        return np.zeros((8, 8, 3), np.uint8), {}
+
+
 def test_bad_inputs_give_one_clear_error_each() -> None:
     with pytest.raises(ValueError, match="continuous Box action space"):
         PILCO("CartPole-v1", task={"cost": {"matrix": [[1, 0, 0, 0]], "target": [0], "width": 1}})
+    with pytest.raises(ValueError, match="flat Box observation space"):
+        PILCO(_ImageObs(), task={"cost": {"matrix": [[1]], "target": [0], "width": 1}})
     with pytest.raises(ValueError, match="finite bounds"):
         PILCO(_Unbounded(), task={"cost": {"matrix": [[1, 0]], "target": [0], "width": 1}})
     with pytest.raises(ValueError, match="saturating cost"):

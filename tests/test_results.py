@@ -81,7 +81,8 @@ def test_reference_files_next_to_summaries_are_skipped(tmp_path: Path) -> None:
     from mbrl_agents.results import load_summaries
 
     (tmp_path / "oracle_same_starts_Pendulum-v1.json").write_text(json.dumps({"env": "Pendulum-v1"}))
-    for exact in ("idp_exact_mpc.json", "reacher_exact_mpc.json", "swingup_exact_mpc.json"):  # exact_mpc.py
+    for exact in ("idp_exact_mpc.json", "reacher_exact_mpc.json", "swingup_exact_mpc.json",
+                  "cartpole_exact_mpc.json"):  # exact_mpc.py
         (tmp_path / exact).write_text(json.dumps({"rows": []}))
     for own in ("normalisation.json", "sweep.json", "stats.json"):  # what the report and sweeps write
         (tmp_path / own).write_text(json.dumps({"runs": 3}))
