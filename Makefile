@@ -9,7 +9,7 @@ export OMP_NUM_THREADS ?= 1
 export OPENBLAS_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 
-.PHONY: install train test test-slow lint bench report clean
+.PHONY: install train test test-slow lint bench headline report clean
 
 install: $(STAMP)
 
@@ -39,12 +39,22 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(PY) scripts/bench.py
 
+# The headline sweep: every results folder's sweep.yml, run into that folder (finished runs are
+# skipped, killed ones resume from their checkpoints: run it again after an interruption), then
+# the report. JOBS runs at a time (one core each). The full sweep is days of CPU time on 2 cores.
+SWEEPS := $(wildcard results/*/sweep.yml)
+JOBS ?= 2
+headline: $(STAMP)
+	@status=0; for f in $(SWEEPS); do \
+		$(PY) scripts/compare.py run --config $$f --out $$(dirname $$f) --jobs $(JOBS) || status=1; \
+	done; $(MAKE) report; exit $$status
+
 # The README's headline: one table, the score statistics and one figure per env, from the JSON
-# summaries of every results folder (results/headline, and the README's results:headline block).
-HEADLINE := results/baselines results/mbrl results/mbpo results/pilco results/cartpole results/mujoco \
-	results/ball_paddle results/auto
+# summaries of every results folder with a sweep.yml but the references' (results/headline, and
+# the README's results:headline block).
 report: $(STAMP)
-	$(PY) scripts/compare.py report $(HEADLINE) --out results/headline --readme README.md
+	$(PY) scripts/compare.py report $(filter-out results/oracle,$(patsubst %/sweep.yml,%,$(SWEEPS))) \
+		--out results/headline --readme README.md
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

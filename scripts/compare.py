@@ -23,7 +23,8 @@ and ``sample_efficiency.png`` (IQM against env steps) of the normalised scores (
 extra), and ``README.md`` into the folder, and the table into the project README between
 ``<!-- results:<folder name>:start/end -->`` markers if present. A combined report (several
 folders, ``--out``) is the headline: its statistics and figures go into the README block too
-(``make report`` writes ``results/headline`` from every results folder).
+(``make report`` writes ``results/headline`` from every results folder; ``make headline`` first runs
+every folder's ``sweep.yml`` into it).
 """
 
 from __future__ import annotations

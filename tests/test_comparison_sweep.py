@@ -30,6 +30,38 @@ def test_expands_algos_envs_seeds_with_per_pair_budgets() -> None:
     assert RunSpec("pets", "mbrl/PendulumSwingUp-v0", 3, 1, 0, 1).name == "pets_mbrl-PendulumSwingUp-v0_s3"
 
 
+def test_evaluation_settings_per_pair_and_skipped_pairs() -> None:
+    cfg = SweepConfig(algos=("sac", "pets"), envs=("Pendulum-v1", "mbrl/PendulumSwingUp-v0"), seeds=(0,),
+                      total_timesteps=600, eval_freq=500, eval_episodes=5,
+                      evaluations={"*": {"mbrl/PendulumSwingUp-v0": {"eval_freq": 300, "eval_episodes": 2}},
+                                   "pets": {"mbrl/PendulumSwingUp-v0": {"eval_episodes": 3},
+                                            "Pendulum-v1": {"eval_freq": 200}}})
+    got = {(r.algo, r.env): (r.eval_freq, r.eval_episodes) for r in cfg.runs()}
+    assert got == {("sac", "Pendulum-v1"): (500, 5), ("sac", "mbrl/PendulumSwingUp-v0"): (300, 2),
+                   ("pets", "Pendulum-v1"): (200, 5), ("pets", "mbrl/PendulumSwingUp-v0"): (300, 3)}
+    assert cfg.runs()[1].settings() == {"total_timesteps": 600, "eval_freq": 300, "eval_episodes": 2}
+    skipped = SweepConfig(algos=("sac", "lqr"), envs=("Pendulum-v1", "mbrl/LinearQuadratic-v0"), seeds=(0,),
+                          total_timesteps=5, skip={"lqr": ["Pendulum-v1"]})
+    assert [(r.algo, r.env) for r in skipped.runs()] == [
+        ("sac", "Pendulum-v1"), ("sac", "mbrl/LinearQuadratic-v0"), ("lqr", "mbrl/LinearQuadratic-v0")]
+    with pytest.raises(SweepError, match="skip names algo 'td3'"):
+        SweepConfig(algos=("sac",), envs=("Pendulum-v1",), skip={"td3": ["Pendulum-v1"]})
+    with pytest.raises(SweepError, match=r"skip\['sac'\] names env 'Pendulum-v9'"):
+        SweepConfig(algos=("sac",), envs=("Pendulum-v1",), skip={"sac": ["Pendulum-v9"]})
+    with pytest.raises(SweepError, match="must be a list of envs"):
+        SweepConfig(algos=("sac",), envs=("Pendulum-v1",), skip={"sac": "Pendulum-v1"})
+    with pytest.raises(SweepError, match="evaluations name algo 'td3'"):
+        SweepConfig(algos=("sac",), envs=("Pendulum-v1",), evaluations={"td3": {"Pendulum-v1": {}}})
+    with pytest.raises(SweepError, match=r"evaluations\['\*'\] name env 'Pendulum-v9'"):
+        SweepConfig(algos=("sac",), envs=("Pendulum-v1",), evaluations={"*": {"Pendulum-v9": {}}})
+    with pytest.raises(SweepError, match="unknown key.*'episodes'"):
+        SweepConfig(algos=("sac",), envs=("Pendulum-v1",),
+                    evaluations={"sac": {"Pendulum-v1": {"episodes": 2}}})
+    with pytest.raises(SweepError, match="eval_episodes >= 1"):
+        SweepConfig(algos=("sac",), envs=("Pendulum-v1",),
+                    evaluations={"sac": {"Pendulum-v1": {"eval_episodes": 0}}})
+
+
 def test_yaml_and_bad_settings_are_refused_naming_the_entry(tmp_path: Path) -> None:
     path = tmp_path / "sweep.yml"
     path.write_text("algos: [sac]\nenvs: [Pendulum-v1]\nseeds: [0]\ntotal_timesteps: 10\n")

@@ -140,6 +140,14 @@ class SweepConfig:
     """Evaluate every this many env steps (0: at the end only)."""
     eval_episodes: int = 5
     """Episodes per evaluation."""
+    evaluations: Mapping[str, Mapping[str, Mapping[str, int]]] = field(default_factory=dict)
+    """Evaluation settings per pair, ``{algo: {env: {"eval_freq": N, "eval_episodes": M}}}`` (either
+    key may be left out); the algo ``"*"`` stands for every algo on that env, and a named algo's
+    entry overrides it key by key. They override ``eval_freq`` and ``eval_episodes``: envs differ in
+    how noisy one evaluation is, agents in how often it pays to look."""
+    skip: Mapping[str, Sequence[str]] = field(default_factory=dict)
+    """Pairs the sweep does not run, ``{algo: [env, ...]}``: where an agent does not apply (LQR on a
+    non-linear env) or is not wanted."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "algos", tuple(self.algos))
@@ -158,6 +166,28 @@ class SweepConfig:
                     raise SweepError(f"budgets[{algo!r}] name env {env!r}, which the sweep does not run")
                 if int(steps) < 0:
                     raise SweepError(f"budget of ({algo}, {env}) must be >= 0, got {steps}")
+        for algo, skipped in self.skip.items():
+            if algo not in self.algos:
+                raise SweepError(f"skip names algo {algo!r}, which the sweep does not run")
+            if isinstance(skipped, str):
+                raise SweepError(f"skip[{algo!r}] must be a list of envs, got the string {skipped!r}")
+            for env in skipped:
+                if env not in self.envs:
+                    raise SweepError(f"skip[{algo!r}] names env {env!r}, which the sweep does not run")
+        for algo, settings in self.evaluations.items():
+            if algo != "*" and algo not in self.algos:
+                raise SweepError(f"evaluations name algo {algo!r}, which the sweep does not run")
+            for env, entry in settings.items():
+                if env not in self.envs:
+                    raise SweepError(f"evaluations[{algo!r}] name env {env!r}, which the sweep does not run")
+                bad = sorted(set(entry) - {"eval_freq", "eval_episodes"})
+                if bad:
+                    raise SweepError(f"evaluations[{algo!r}][{env!r}]: unknown key(s) {bad}; valid: "
+                                     "eval_freq, eval_episodes")
+                freq, episodes = self.evaluation(algo, env)
+                if freq < 0 or episodes < 1:
+                    raise SweepError(f"evaluations[{algo!r}][{env!r}]: need eval_freq >= 0 and "
+                                     f"eval_episodes >= 1, got {freq}, {episodes}")
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> SweepConfig:
@@ -189,14 +219,22 @@ class SweepConfig:
             raise SweepError(f"no budget for ({algo}, {env}): give total_timesteps or budgets[{algo}][{env}]")
         return int(steps)
 
+    def evaluation(self, algo: str, env: str) -> tuple[int, int]:
+        """``(eval_freq, eval_episodes)`` of a pair: ``evaluations[algo][env]``, then
+        ``evaluations["*"][env]``, then the sweep's ``eval_freq`` / ``eval_episodes``."""
+        entry = {**self.evaluations.get("*", {}).get(env, {}),
+                 **self.evaluations.get(algo, {}).get(env, {})}
+        return (int(entry.get("eval_freq", self.eval_freq)),
+                int(entry.get("eval_episodes", self.eval_episodes)))
+
     def runs(self, tuned: Callable[[str, str], int | None] | None = None) -> list[RunSpec]:
         """Every run, algo-major (so that a partial sweep has whole algorithms first).
 
         Args:
             tuned: the tuned budget of a pair, for pairs the config gives none (see :func:`validate`).
         """
-        return [RunSpec(a, e, s, self.budget(a, e, tuned), self.eval_freq, self.eval_episodes)
-                for a in self.algos for e in self.envs for s in self.seeds]
+        return [RunSpec(a, e, s, self.budget(a, e, tuned), *self.evaluation(a, e))
+                for a in self.algos for e in self.envs if e not in self.skip.get(a, ()) for s in self.seeds]
 
     def to_plain(self) -> dict[str, Any]:
         """JSON-safe settings (what ``sweep.json`` holds)."""

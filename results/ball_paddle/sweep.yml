@@ -2,7 +2,7 @@
 # steps (SAC: 100,000, so that the table has SAC at 10,000 and at 100,000 from one run), an
 # evaluation of 3 episodes every 1,000 steps. Runs are algo-major (every PETS run first); the
 # runs already in results/ball_paddle are skipped (finished) or resumed (checkpointed):
-#   python scripts/compare.py run --config results/ball_paddle/study.yml --out results/ball_paddle --jobs 2
+#   python scripts/compare.py run --config results/ball_paddle/sweep.yml --out results/ball_paddle --jobs 2
 # then `python scripts/compare.py report results/ball_paddle` (the variant table).
 algos: [pets, sac]
 envs:
