@@ -68,6 +68,8 @@ def test_the_statistics_compare_the_env_set_most_algos_share() -> None:
     assert envs == ["E", "F"] and set(scores) == {"pets", "sac"}
     np.testing.assert_allclose(scores["pets"][:, 1], [0.6, 0.6, 0.6])
     assert scored_tasks(data, {}) == ([], [])
+    one_seed = data + [summary("td3", 0, [(1000, -30.0)], env="F")]  # one seed on F: not a pair
+    assert scored_tasks(one_seed, refs) == (["pets", "sac"], ["E", "F"])
 
 
 def test_checkpoint_scores_take_each_run_s_last_evaluation_before_the_checkpoint() -> None:

@@ -77,17 +77,19 @@ def scored_tasks(summaries: Sequence[Mapping[str, Any]],
     """The envs and the learning algos that the score statistics compare: ``(algos, envs)``.
 
     Stratified bootstraps need every algorithm on the same tasks. Among the env sets that some
-    learning algo ran (envs with references only), the one that covers the most ``(algo, env)``
-    pairs wins (ties: more algos, then more envs, then the names); the algos are those that ran
-    all of its envs. A sweep where one algo ran everything and others only part is therefore
-    compared on the part the most of them share; the others are named as left out.
+    learning algo ran with at least 2 seeds (envs with references only), the one that covers the
+    most ``(algo, env)`` pairs wins (ties: more algos, then more envs, then the names); the algos
+    are those that ran all of its envs. A sweep where one algo ran everything and others only part
+    is therefore compared on the part the most of them share; the others are named as left out.
 
     Agents that do not learn (the oracles and the random agent: budget 0) are left out; they define
     the score.
     """
     grouped = group(summaries)
     learning = sorted({a for (a, _), runs in grouped.items() if any(r["total_timesteps"] > 0 for r in runs)})
-    ran = {a: frozenset(e for (b, e) in grouped if b == a and e in references) for a in learning}
+    # a bootstrap over runs needs at least 2 of them: a pair with one seed does not count
+    ran = {a: frozenset(e for (b, e), rs in grouped.items() if b == a and e in references
+                        and len({r["seed"] for r in rs}) >= 2) for a in learning}
     best: tuple[tuple[int, int, int, tuple[str, ...]], list[str], list[str]] | None = None
     for envs in {s for s in ran.values() if s}:
         algos = [a for a in learning if envs <= ran[a]]
