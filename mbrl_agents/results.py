@@ -20,8 +20,9 @@ REPORT_FILES = frozenset({"normalisation.json", "sweep.json", "stats.json"})
 #: Prefixes of other scripts' reference files kept next to the summaries
 #: (``scripts/oracle_same_starts.py``, ``scripts/ball_paddle_demo.py``, ``scripts/ball_paddle_gif.py``,
 #: ``scripts/exact_mpc.py``).
-REFERENCE_PREFIXES = ("oracle_same_starts_", "scripted_", "learned_vs_scripted", "idp_exact_mpc",
-                      "reacher_exact_mpc", "swingup_exact_mpc", "cartpole_exact_mpc")
+REFERENCE_PREFIXES = ("oracle_same_starts_", "scripted_", "learned_vs_scripted")
+#: ... and suffixes (``scripts/exact_mpc.py``'s ``<task>_exact_mpc.json``, one per task).
+REFERENCE_SUFFIXES = ("_exact_mpc.json",)
 
 REQUIRED_KEYS = (
     "algo", "env", "seed", "total_timesteps", "wall_time_s", "eval", "final_return_mean",
@@ -37,7 +38,8 @@ def load_summaries(folder: str | Path) -> list[dict[str, Any]]:
     """
     out = []
     for path in sorted(Path(folder).glob("*.json")):
-        if path.name in REPORT_FILES or path.name.startswith(REFERENCE_PREFIXES):
+        if path.name in REPORT_FILES or path.name.startswith(REFERENCE_PREFIXES) \
+                or path.name.endswith(REFERENCE_SUFFIXES):
             continue
         data = json.loads(path.read_text())
         missing = [k for k in REQUIRED_KEYS if k not in data]

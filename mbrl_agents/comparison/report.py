@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -159,13 +160,12 @@ def checkpoint_scores(summaries: Sequence[Mapping[str, Any]], references: Mappin
 
 def plot_sample_efficiency(curves: Mapping[str, tuple[np.ndarray, Any]], path: Path) -> Path:
     """IQM normalised score against env steps (log axis) with its 95 % band, one line per algo; each
-    algo on its own checkpoints (budgets differ by orders of magnitude between agents)."""
-    import matplotlib
+    algo on its own checkpoints (budgets differ by orders of magnitude between agents), which
+    :func:`~mbrl_agents.comparison.stats.plot_sample_efficiency_curve` (one shared axis) cannot draw."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8.0, 4.2))
+    fig = Figure(figsize=(8.0, 4.2))
+    ax = fig.add_subplot()
     for algo, (steps, curve) in curves.items():
         line, = ax.plot(steps, curve.iqm, "--" if algo in MODEL_FREE else "-", marker="o", ms=3, label=algo)
         ax.fill_between(steps, curve.low, curve.high, alpha=0.2, color=line.get_color())
@@ -177,8 +177,12 @@ def plot_sample_efficiency(curves: Mapping[str, tuple[np.ndarray, Any]], path: P
     ax.grid(alpha=0.3, which="both")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
     return path
+
+
+def _cell(iv: Any) -> str:
+    """An :class:`~mbrl_agents.comparison.stats.Interval` as a table cell, ``point [low, high]``."""
+    return f"{iv.point:.2f} [{iv.low:.2f}, {iv.high:.2f}]"
 
 
 def score_statistics(summaries: Sequence[Mapping[str, Any]], references: Mapping[str, Mapping[str, Any]],
@@ -225,8 +229,8 @@ def score_statistics(summaries: Sequence[Mapping[str, Any]], references: Mapping
         data["algos"][algo] = {}
         for metric in ("iqm", "mean", "median", "optimality_gap"):
             iv = getattr(res, metric)
-            cells.append(f"{iv.point:.2f} [{iv.low:.2f}, {iv.high:.2f}]")
-            data["algos"][algo][metric] = {"point": iv.point, "low": iv.low, "high": iv.high}
+            cells.append(_cell(iv))
+            data["algos"][algo][metric] = asdict(iv)
         lines.append(f"| {algo} | " + " | ".join(cells) + " |")
     if left_out:
         lines.append("\nNot in these statistics (they did not run all of these envs): "
@@ -239,10 +243,8 @@ def score_statistics(summaries: Sequence[Mapping[str, Any]], references: Mapping
         lines += ["\nProbability of improvement over SAC, `P(X > sac)`: that a run of X scores above a run "
                   "of SAC on an env drawn from these (0.5: neither is better; 95 % intervals):\n",
                   "| X | P(X > sac) |", "|---|---|"]
-        lines += [f"| {x} | {iv.point:.2f} [{iv.low:.2f}, {iv.high:.2f}] |"
-                  for (x, _), iv in improvement.items()]
-        data["probability_of_improvement_over_sac"] = {
-            x: {"point": iv.point, "low": iv.low, "high": iv.high} for (x, _), iv in improvement.items()}
+        lines += [f"| {x} | {_cell(iv)} |" for (x, _), iv in improvement.items()]
+        data["probability_of_improvement_over_sac"] = {x: asdict(iv) for (x, _), iv in improvement.items()}
     curves: dict[str, tuple[np.ndarray, Any]] = {}
     for algo in scores:
         steps, per_checkpoint = checkpoint_scores(summaries, references, algo, envs, seeds)
