@@ -244,6 +244,11 @@ def csv_rows(
     return rows
 
 
+def _seeds_label(algo: str, n: int) -> str:
+    """A curve's legend entry: the algo and its number of seeds (``"pets (1 seed)"``)."""
+    return f"{algo} ({n} seed{'' if n == 1 else 's'})"
+
+
 def plot_curves(
     summaries: Sequence[Mapping[str, Any]], path: str | Path,
     thresholds: Mapping[str, float] | None = None,
@@ -265,7 +270,7 @@ def plot_curves(
             common = sorted(set.intersection(*[{r["timesteps"] for r in s["eval"]} for s in runs]))
             curves = np.array([[next(r["return_mean"] for r in s["eval"] if r["timesteps"] == t)
                                 for t in common] for s in runs])
-            line, = ax.plot(common, np.median(curves, axis=0), label=f"{algo} ({len(runs)} seeds)")
+            line, = ax.plot(common, np.median(curves, axis=0), label=_seeds_label(algo, len(runs)))
             ax.fill_between(common, curves.min(axis=0), curves.max(axis=0), alpha=0.2,
                             color=line.get_color())
         if env in thresholds:
@@ -312,7 +317,7 @@ def plot_env(summaries: Sequence[Mapping[str, Any]], env: str, path: str | Path,
         x = [steps[i] for i in learned]
         y = curves[:, learned]
         style = "--" if algo in MODEL_FREE else "-"
-        line, = ax.plot(x, np.median(y, axis=0), style, marker="o", ms=3, label=f"{algo} ({len(runs)} seeds)")
+        line, = ax.plot(x, np.median(y, axis=0), style, marker="o", ms=3, label=_seeds_label(algo, len(runs)))
         ax.fill_between(x, np.percentile(y, 25, axis=0), np.percentile(y, 75, axis=0), alpha=0.2,
                         color=line.get_color())
     if references:

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from mbrl_agents.results import (
+    _seeds_label,
     csv_rows,
     first_crossing,
     first_success,
@@ -143,3 +144,8 @@ def test_variant_table_puts_an_env_s_variants_side_by_side() -> None:
     assert "| sac: bounces and return at 3,000 steps | 2.0 bounces, return 50.0 (1 seed) | – |" in lines
     assert "| sac: env steps until an eval episode has length ≥ 500, bounces ≥ 10 | s0: never | – |" in lines
     assert variant_table(runs, "mbrl/Other-v0", criterion, "bounces") == ""
+
+
+def test_a_curve_label_counts_its_seeds_in_the_singular_and_the_plural() -> None:
+    assert _seeds_label("pets", 1) == "pets (1 seed)"
+    assert _seeds_label("sac", 3) == "sac (3 seeds)"
