@@ -27,7 +27,9 @@ whether it is known to terminate); :func:`auto_hyperparams` turns the facts into
   600 steps (-1022 and -1069 with warm refits alone, -972 with the doubling restarts, against
   -540 with refits from scratch and the tuned -542);
 - ``learning_starts``: half an episode of random steps, in [50, 200] (the swing-up's tuned 100:
-  200 let one seed in three see the top too late); ``refit_every`` 50 steps while the episodes
+  200 let one seed in three see the top too late; on ``Pendulum-v1``, whose episodes start
+  anywhere on the circle, the same 100 cost about 60 % more at 600 steps than its entry's 200,
+  ``results/auto/README.md``); ``refit_every`` 50 steps while the episodes
   are short (<= 200 steps), else 250 (a refit per quarter of a long episode).
 
 MBPO takes the same ensemble and refit schedule (``model_train_freq``), 400 random steps, and
