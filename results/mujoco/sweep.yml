@@ -2,7 +2,8 @@
 # settings (Reacher: its pets.yml entry; pets-auto: the automatic ones) for 5,000 steps on IDP and
 # Reacher and 10,000 on Pusher and HalfCheetah, an evaluation every 1,000 (2 episodes on IDP, 3 on
 # Pusher, 5 on Reacher; on HalfCheetah one 1,000-step episode every 2,500, since a planner's
-# evaluation there costs as many decisions as training does); SAC, TD3 and PPO for 50,000 with 5 every 2,500. Run so far: see results/mujoco/README.md.
+# evaluation there costs as many decisions as training does); SAC, TD3 and PPO for 50,000 with 5
+# every 2,500. Run so far: see results/mujoco/README.md.
 #   python scripts/compare.py run --config results/mujoco/sweep.yml --out results/mujoco
 algos: [pets, mbpo, pets-auto, sac, td3, ppo]
 envs: [InvertedDoublePendulum-v5, Reacher-v5, Pusher-v5, HalfCheetah-v5]
