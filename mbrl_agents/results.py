@@ -95,6 +95,11 @@ def criterion_text(criterion: Mapping[str, float]) -> str:
     return ", ".join(f"{k} ≥ {v:g}" for k, v in criterion.items())
 
 
+def _n_seeds(n: int) -> str:
+    """``"1 seed"``, ``"3 seeds"``: a count of runs in tables and legends."""
+    return f"{n} seed{'' if n == 1 else 's'}"
+
+
 def variant_table(summaries: Sequence[Mapping[str, Any]], env_id: str, criterion: Mapping[str, float],
                   metric: str, at_steps: Sequence[int] = (10_000,)) -> str:
     """One env's variants (its ``ID@key=value`` specs) side by side: per algorithm the env steps
@@ -141,7 +146,7 @@ def variant_table(summaries: Sequence[Mapping[str, Any]], env_id: str, criterion
                 values = [float(rec.get(f"{metric}_mean", np.nan)) for rec in records]
                 returns = [float(rec["return_mean"]) for rec in records]
                 cells.append(f"{np.median(values):.1f} {metric}, return {np.median(returns):.1f} "
-                             f"({len(records)} seed{'s' if len(records) > 1 else ''})")
+                             f"({_n_seeds(len(records))})")
             if any_cell:
                 lines.append(f"| {algo}: {metric} and return at {steps:,} steps | "
                              + " | ".join(cells) + " |")
@@ -246,7 +251,7 @@ def csv_rows(
 
 def _seeds_label(algo: str, n: int) -> str:
     """A curve's legend entry: the algo and its number of seeds (``"pets (1 seed)"``)."""
-    return f"{algo} ({n} seed{'' if n == 1 else 's'})"
+    return f"{algo} ({_n_seeds(n)})"
 
 
 def plot_curves(
