@@ -314,6 +314,45 @@ def test_particles_with_stochastic_dynamics() -> None:
     assert res.info["X_particles"][:, 0].ne(res.info["X_particles"][:, 1]).any()  # particles differ
 
 
+@pytest.mark.parametrize("particles", [1, 4])
+def test_without_the_fresh_rollout_the_plan_keeps_its_own(particles: int) -> None:
+    """``fresh_rollout=False``: the same plan, and the rollout and cost it was chosen with.
+
+    On deterministic dynamics (particle ``k`` drifts by ``0.1 k``) those equal a fresh rollout's;
+    on stochastic ones ``cost`` is the best sample's own (``info["best_cost"]``) and ``X`` the
+    rollout that gave it, one dynamics call per step fewer than the fresh rollout's."""
+    offsets = 0.1 * torch.arange(particles, dtype=F64)[:, None]
+
+    def dyn(x: Tensor, u: Tensor) -> Tensor:
+        return x + u + (offsets if particles > 1 else 0.0)
+
+    x0, U0 = torch.tensor([[1.0], [-2.0]], dtype=F64), torch.zeros(2, 6, 1, dtype=F64)
+    cfg = ICEMConfig(population=30, num_elites=4, iterations=3, particles=particles, seed=3)
+    fresh = icem(dyn, quadratic(0.5), x0, U0, cfg)
+    own = icem(dyn, quadratic(0.5), x0, U0, dataclasses.replace(cfg, fresh_rollout=False))
+    torch.testing.assert_close(own.U, fresh.U)
+    torch.testing.assert_close(own.X, fresh.X)
+    torch.testing.assert_close(own.cost, fresh.cost)
+    if particles > 1:
+        torch.testing.assert_close(own.info["X_particles"], fresh.info["X_particles"])
+
+    noise_gen = torch.Generator().manual_seed(5)
+    calls = [0]
+
+    def noisy(x: Tensor, u: Tensor) -> Tensor:
+        calls[0] += 1
+        return x + u + 0.3 * torch.randn(x.shape, generator=noise_gen, dtype=x.dtype)
+
+    res = icem(noisy, quadratic(0.5), x0, U0, dataclasses.replace(cfg, fresh_rollout=False))
+    assert calls[0] == 3 * 6  # three iterations of six steps, no seventh rollout
+    torch.testing.assert_close(res.cost, res.info["best_cost"])
+    X = res.info["X_particles"] if particles > 1 else res.X.unsqueeze(-3)
+    U = res.U.unsqueeze(-3).expand(2, X.shape[-3], 6, 1)
+    torch.testing.assert_close(trajectory_cost(quadratic(0.5), X, U).mean(-1), res.cost)
+    with pytest.raises(ValueError, match="fresh_rollout=False needs return_best=True"):
+        CEMConfig(fresh_rollout=False)
+
+
 @pytest.mark.parametrize("planner", [cem, icem, mppi])
 @pytest.mark.parametrize("where", ["dynamics", "cost"])
 def test_nan_samples_are_ignored(planner: Planner, where: str) -> None:

@@ -67,6 +67,10 @@ class PETSPolicy(MPCPolicy):
             values["noise_sigma"] = (0.5 * half).tolist()
         else:
             values["init_std"] = (0.5 * half).tolist()
+            # the executed plan is the best sample: its own rollout gives the logged predicted
+            # return, and the fresh one of the planner's default would cost 13-20 % of a decision
+            if self.planner_overrides.get("return_best", cfg_cls.return_best):
+                values["fresh_rollout"] = False
         self.config = build_config(cfg_cls, {**values, **self.planner_overrides}, planner)
         self.mid = (0.5 * (self.u_low + self.u_high)).to(self.dtype)
         self._rows = [0]  # a list: assigning an attribute of an nn.Module costs ~10 us per model step

@@ -6,7 +6,8 @@
   a ball--paddle contact (the ball's vertical velocity changes by more than 0.05 m/s beyond
   gravity's). Errors are RMSEs in units of the spread of each dim's one-step change.
 - ``decision``: a PETS decision at the shipped BallPaddle settings (``joint_acc``), plain and
-  structured (and structured with the smaller :data:`SMALLER_POPULATIONS`), beside ``Pendulum-v1``
+  structured (and structured with the smaller :data:`SMALLER_POPULATIONS` and with the narrower
+  arm ensemble :data:`NARROW_ARM`, also in ``accuracy``), beside ``Pendulum-v1``
   at its shipped settings; closed loop on the real env after a
   fit on random transitions. Target (issue 15): 50 ms where the ``Pendulum-v1`` decision takes
   30 ms, i.e. at most 5/3 of it on the same machine.
@@ -36,6 +37,10 @@ DECISION_RATIO_TARGET = 50.0 / 30.0
 #: joint_acc agent of results/ball_paddle (4,722 steps) juggled as well with 50 samples as with
 #: 100 (results/ball_paddle/README.md, "planner size").
 SMALLER_POPULATIONS = (50,)
+#: A narrower arm ensemble measured beside the shipped one (3 x 128, the automatic width for a
+#: 21-D state): Pendulum-v1's width. Its one-step error and decision time are in the bench; it has
+#: not been run through a 10,000-step study (results/ball_paddle), so the shipped settings keep 128.
+NARROW_ARM = (64, 64, 64)
 REFIT_TARGET_S = 2.0
 
 
@@ -84,8 +89,11 @@ def _accuracy(opts: Opts, settings: dict[str, Any]) -> list[Row]:
     contact = (delta[te, 5] + 9.81 * 0.02).abs() > 0.05
     ens = {**settings["ensemble"], "epochs": 5 if opts.quick else settings["ensemble"].get("epochs", 200)}
     rows: list[Row] = []
-    for structure in (None, "ball_paddle"):
-        model = ensemble_model(21, 3, ensemble_config(ens, 0, "cpu"), structure)
+    variants = [(None, ens), ("ball_paddle", ens)]
+    if not opts.quick:
+        variants.append(("ball_paddle", {**ens, "hidden": list(NARROW_ARM)}))
+    for structure, ens_v in variants:
+        model = ensemble_model(21, 3, ensemble_config(ens_v, 0, "cpu"), structure)
         t0 = time.perf_counter()
         model.fit(train)
         fit_s = time.perf_counter() - t0
@@ -94,10 +102,18 @@ def _accuracy(opts: Opts, settings: dict[str, Any]) -> list[Row]:
         parts = {"ball_pos": slice(0, 3), "ball_vel": slice(3, 6), "arm": slice(9, 21)}
         errors = {f"{name}_{where}": _rmse(err, mask, dims) for name, dims in parts.items()
                   for where, mask in (("flight", ~contact), ("contact", contact))}
-        rows.append({"part": "accuracy", "model": structure or "plain", "env": f"{ENV} (opspace_acc juggler)",
-                     "N": n, "contact_rows": int(contact.sum()), "fit_s": fit_s, **errors,
+        rows.append({"part": "accuracy", "model": _label(structure, ens_v),
+                     "env": f"{ENV} (opspace_acc juggler)", "N": n, "contact_rows": int(contact.sum()),
+                     "fit_s": fit_s, **errors,
                      "load_1min": os.getloadavg()[0]})
     return rows
+
+
+def _label(structure: str | None, ens: dict[str, Any]) -> str:
+    """``plain`` or the structure's name, with the arm's width where it is not the shipped one."""
+    name = structure or "plain"
+    hidden = ens.get("hidden")
+    return f"{name}, arm {len(hidden)} x {hidden[0]}" if hidden and tuple(hidden) == NARROW_ARM else name
 
 
 def _rmse(err: Any, rows: Any, dims: slice) -> float:
@@ -142,13 +158,17 @@ def bench_ball_paddle_agents(opts: Opts) -> list[Row]:
                  "population": pendulum["population"], "horizon": pendulum["horizon"], "median_ms": pend,
                  "ratio_vs_pendulum": 1.0,
                  "load_1min": os.getloadavg()[0]})
-    sizes = [(None, settings["population"]), ("ball_paddle", settings["population"])]
-    sizes += [("ball_paddle", p) for p in SMALLER_POPULATIONS if not opts.quick]
-    for structure, population in sizes:
-        times = _decisions(ENV, {"action_mode": MODE},
-                           {**settings, "structure": structure, "population": population}, steps, opts.quick)
+    shipped = settings["ensemble"]
+    sizes = [(None, settings["population"], shipped), ("ball_paddle", settings["population"], shipped)]
+    if not opts.quick:
+        sizes += [("ball_paddle", p, shipped) for p in SMALLER_POPULATIONS]
+        sizes.append(("ball_paddle", settings["population"], {**shipped, "hidden": list(NARROW_ARM)}))
+    for structure, population, ens in sizes:
+        times = _decisions(ENV, {"action_mode": MODE}, {**settings, "structure": structure,
+                                                         "population": population, "ensemble": ens},
+                           steps, opts.quick)
         med = statistics.median(times)
-        rows.append({"part": "decision", "model": structure or "plain", "env": f"{ENV}@action_mode={MODE}",
+        rows.append({"part": "decision", "model": _label(structure, ens), "env": f"{ENV}@action_mode={MODE}",
                      "population": population, "horizon": settings["horizon"], "median_ms": med,
                      "p90_ms": float(np.percentile(times, 90)), "ratio_vs_pendulum": med / pend,
                      "target": f"<= {DECISION_RATIO_TARGET:.2f}x Pendulum-v1",

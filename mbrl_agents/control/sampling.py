@@ -74,10 +74,19 @@ class _CrossEntropyConfig(_SamplerConfig):
     the best cost per iteration never increases for deterministic dynamics."""
     return_best: bool = False
     """Return the lowest-cost sample seen in any iteration instead of the final mean."""
+    fresh_rollout: bool = True
+    """Roll the returned plan out once more for its ``X`` and ``cost`` (new particles: an unbiased
+    estimate of its cost). False (needs ``return_best``) returns the best sample's own rollout
+    and cost from the iteration that found it, the lowest of the sampled costs and so an
+    optimistic one, and saves that rollout: an eighth to a fifth of a three-iteration decision
+    (a batch of ``particles`` rows costs nearly what ``population x particles`` do on a CPU)."""
 
     def __post_init__(self) -> None:
         _check_common(self, type(self).__name__)
         _check_elites(self, type(self).__name__)
+        if not self.fresh_rollout and not self.return_best:
+            raise ValueError(f"{type(self).__name__}.fresh_rollout=False needs return_best=True (the "
+                             "final mean has no rollout of its own)")
 
 
 @dataclass(frozen=True)
@@ -476,6 +485,7 @@ def _cross_entropy(
     std = _per_dim(cfg.init_std, m, x0, "init_std").expand(*batch, T, m)
     best_cost = torch.full(batch, math.inf, dtype=x0.dtype, device=x0.device)
     best_U = mean
+    best_X: Tensor | None = None  # the best sample's rollout (..., [K,] T+1, n), without fresh_rollout
     history: list[Tensor] = []
     elite_U = mean.unsqueeze(-3)
     iterations = 0
@@ -488,7 +498,7 @@ def _cross_entropy(
             if add_mean and i == cfg.iterations - 1:
                 parts.append(mean.unsqueeze(-3))
             samples = _clip(torch.cat(parts, dim=-3) if len(parts) > 1 else parts[0], lo, hi)
-            _, J = _evaluate(dynamics, cost, final_cost, x0, samples, cfg.particles)
+            Xs, J = _evaluate(dynamics, cost, final_cost, x0, samples, cfg.particles)
             _check_some_finite(J)
             elite_cost, idx = torch.topk(J, E, dim=-1, largest=False, sorted=True)
             elite_U = torch.take_along_dim(samples, idx[..., None, None], dim=-3)
@@ -496,6 +506,12 @@ def _cross_entropy(
             better = elite_cost[..., 0] < best_cost
             best_cost = torch.where(better, elite_cost[..., 0], best_cost)
             best_U = torch.where(better[..., None, None], elite_U[..., 0, :, :], best_U)
+            if not cfg.fresh_rollout:  # keep the best sample's rollout: Xs (..., P, [K,] T+1, n)
+                extra = Xs.dim() - J.dim()  # the dims after the sample axis
+                at = idx[..., :1].reshape(*idx.shape[:-1], 1, *([1] * extra))
+                X_new = torch.take_along_dim(Xs, at, dim=J.dim() - 1).squeeze(J.dim() - 1)
+                keep = better.reshape(*better.shape, *([1] * extra))
+                best_X = X_new if best_X is None else torch.where(keep, X_new, best_X)
             elite_mean, elite_std = _elite_moments(elite_U, elite_cost)
             mean = cfg.alpha * mean + (1.0 - cfg.alpha) * elite_mean
             std = cfg.alpha * std + (1.0 - cfg.alpha) * elite_std
@@ -503,7 +519,11 @@ def _cross_entropy(
             if bool((std.amax(dim=(-2, -1)) < cfg.min_std).all()):
                 break
         U = _clip(best_U if cfg.return_best else mean, lo, hi)
-        X, J_plan, X_particles = _final(dynamics, cost, final_cost, x0, U, cfg.particles)
+        if cfg.fresh_rollout or best_X is None:
+            X, J_plan, X_particles = _final(dynamics, cost, final_cost, x0, U, cfg.particles)
+        else:  # the best sample's own rollout (its actions were clipped when it was drawn)
+            X_particles = best_X if cfg.particles > 1 else None
+            X, J_plan = (best_X.mean(dim=-3) if cfg.particles > 1 else best_X), best_cost
     info: dict[str, Any] = {
         "cost_history": torch.stack(history),
         "std": std,
@@ -551,7 +571,8 @@ def cem(
         sample of any iteration), clipped into the bounds; ``X (..., T+1, n)`` its fresh rollout
         (with ``particles > 1`` the mean over ``K`` particles, all of them in
         ``info["X_particles"] (..., K, T+1, n)``); ``cost (...)`` its total cost (mean over
-        particles; ``inf`` if NaN); ``K = k = None``; ``iterations`` run; ``converged (...)``
+        particles; ``inf`` if NaN); with ``fresh_rollout=False`` both are the best sample's own
+        from the iteration that found it; ``K = k = None``; ``iterations`` run; ``converged (...)``
         every std below ``min_std``; ``info``: ``cost_history (iterations, ...)`` the best
         sample cost per iteration, ``std (..., T, m)`` final, ``mean (..., T, m)`` final,
         ``elites (..., E, T, m)`` of the last iteration (best first), ``best_U (..., T, m)`` and
@@ -602,7 +623,8 @@ def icem(
         sample of any iteration), clipped into the bounds; ``X (..., T+1, n)`` its fresh rollout
         (with ``particles > 1`` the mean over ``K`` particles, all of them in
         ``info["X_particles"] (..., K, T+1, n)``); ``cost (...)`` its total cost (mean over
-        particles; ``inf`` if NaN); ``K = k = None``; ``iterations`` run; ``converged (...)``
+        particles; ``inf`` if NaN); with ``fresh_rollout=False`` both are the best sample's own
+        from the iteration that found it; ``K = k = None``; ``iterations`` run; ``converged (...)``
         every std below ``min_std``; ``info``: ``cost_history (iterations, ...)`` the best
         sample cost per iteration, ``std (..., T, m)`` final, ``mean (..., T, m)`` final,
         ``elites (..., E, T, m)`` of the last iteration (best first), ``best_U (..., T, m)`` and
