@@ -31,7 +31,10 @@ from mbrl_agents.agents.pilco import PILCO
 from mbrl_agents.autoconfig import AUTO_ALGOS, auto_hyperparams
 
 #: Hyper-parameter keys that are not constructor arguments but are understood by the trainer.
-SPECIAL_KEYS: frozenset[str] = frozenset({"n_timesteps", "n_envs", "noise_type", "noise_std", "_auto"})
+SPECIAL_KEYS: frozenset[str] = frozenset({"n_timesteps", "n_envs", "noise_type", "noise_std", "normalize",
+                                         "_auto"})
+#: What ``normalize`` may set (RL-Zoo's key: SB3's ``VecNormalize`` around the training envs).
+NORMALIZE_KEYS: frozenset[str] = frozenset({"norm_obs", "norm_reward", "clip_obs", "clip_reward", "epsilon"})
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
@@ -237,7 +240,42 @@ def resolve_hyperparams(
         )
     elif "noise_std" in special:
         raise HyperparameterError("noise_std needs noise_type (normal or ornstein-uhlenbeck)")
+    if "normalize" in special:
+        special["normalize"] = normalize_kwargs(spec, special["normalize"], raw.get("gamma"))
     return kwargs, special
+
+
+def normalize_kwargs(spec: AlgoSpec, value: Any, gamma: Any = None) -> dict[str, Any] | None:
+    """``VecNormalize``'s arguments from RL-Zoo's ``normalize`` key, or None for no normalisation.
+
+    ``true`` normalises observations and rewards, ``false`` nothing, a mapping sets
+    :data:`NORMALIZE_KEYS`; the return normaliser discounts with the algorithm's ``gamma`` when it
+    has one, as RL-Zoo's does. Only SB3's model-free agents take it: the model-based ones plan in
+    the env's own units (their reward functions read raw observations).
+
+    Raises:
+        HyperparameterError: for another algorithm, a value of another type or an unknown key.
+    """
+    if value is False or value is None:
+        return None
+    if not spec.takes_policy:
+        raise HyperparameterError(f"normalize (VecNormalize) is for SB3's model-free agents, not "
+                                  f"{spec.name}: the model-based agents plan on the env's own observations "
+                                  "and rewards")
+    if value is True:
+        out: dict[str, Any] = {}
+    elif isinstance(value, Mapping):
+        unknown = sorted(set(value) - NORMALIZE_KEYS)
+        if unknown:
+            raise HyperparameterError(f"normalize has no key {', '.join(map(repr, unknown))}; "
+                                      f"valid: {', '.join(sorted(NORMALIZE_KEYS))}")
+        out = dict(value)
+    else:
+        raise HyperparameterError(f"normalize must be true, false or a mapping of {sorted(NORMALIZE_KEYS)}, "
+                                  f"got {value!r}")
+    if gamma is not None:
+        out["gamma"] = float(gamma)
+    return out
 
 
 #: Separates an env id from its constructor arguments in an env spec: ``ID@key=value,key=value``.

@@ -7,8 +7,9 @@ one. It holds
 
 - ``agent.zip``: the algorithm, saved by its own ``save`` (our agents' never unpickle on load);
 - ``buffers.npz``: the replay buffer's filled rows and position (and MBPO's model buffer), the last
-  observations -- plain arrays, no pickle (a few MB for thousands of transitions, not the whole
-  preallocated capacity);
+  observations, and a ``VecNormalize``'s running statistics and discounted returns where the run
+  normalises (RL-Zoo's ``normalize``) -- plain arrays, no pickle (a few MB for thousands of
+  transitions, not the whole preallocated capacity);
 - ``state.json``: the step count, every random generator the run draws from (Python's, NumPy's
   global one, torch's, the action space's, each env's as it was just before its last reset, the
   evaluation env's), the callbacks' counters and evaluation history, and SB3's episode buffer.
@@ -16,10 +17,13 @@ one. It holds
 Resuming rebuilds the run as ``train.py`` would, loads the checkpoint into it, restores the
 generators, replays each training env's last reset from its saved generator (so every env stands at
 the very state it had), and continues ``learn`` without resetting the step count, logging into the
-same TensorBoard run. For the agents here the resumed run's summary equals an uninterrupted one's
-(checked in the tests); an env whose reset draws from anything but its own ``np_random`` would break
-that, and so would a run that never reaches an episode end at a rollout start (on-policy PPO with
-``n_steps`` not a multiple of the episode length): it never checkpoints.
+same TensorBoard run; at its first rollout start the torch generator and gSDE's exploration
+matrices are put back as they were when the checkpoint was written (``collect_rollouts`` draws
+those matrices just before ``on_rollout_start``). For the agents here the resumed run's summary
+equals an uninterrupted one's (checked in the tests); an env whose reset draws from anything but
+its own ``np_random`` would break that, and so would a run that never reaches an episode end at a
+rollout start (on-policy PPO with ``n_steps`` not a multiple of the episode length): it never
+checkpoints.
 """
 
 from __future__ import annotations
@@ -38,7 +42,9 @@ import numpy as np
 import torch
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.distributions import StateDependentNoiseDistribution
+from stable_baselines3.common.running_mean_std import RunningMeanStd
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper, VecNormalize
 
 from mbrl_agents.configs import plain
 
@@ -100,6 +106,68 @@ def _dummy(venv: VecEnv) -> DummyVecEnv:
     return venv
 
 
+def _vec_normalize(venv: VecEnv) -> VecNormalize | None:
+    """The ``VecNormalize`` in a wrapper chain, or None."""
+    while isinstance(venv, VecEnvWrapper):
+        if isinstance(venv, VecNormalize):
+            return venv
+        venv = venv.venv
+    return None
+
+
+def _save_normalization(arrays: dict[str, np.ndarray], norm: VecNormalize) -> None:
+    """Its running statistics, discounted returns and the last raw observations and rewards."""
+    for name in ("obs_rms", "ret_rms"):
+        rms = getattr(norm, name)
+        if not isinstance(rms, RunningMeanStd):
+            raise TypeError(f"checkpoints support VecNormalize on Box observations only (its {name} is a "
+                            f"{type(rms).__name__})")
+        arrays[f"vecnorm_{name}_mean"], arrays[f"vecnorm_{name}_var"] = rms.mean, rms.var
+        arrays[f"vecnorm_{name}_count"] = np.array([rms.count])
+    arrays["vecnorm_returns"] = norm.returns
+    arrays["vecnorm_old_obs"] = np.asarray(norm.old_obs)
+    arrays["vecnorm_old_reward"] = np.asarray(norm.old_reward)
+
+
+def _load_normalization(arrays: Any, norm: VecNormalize) -> None:
+    for name in ("obs_rms", "ret_rms"):
+        rms = getattr(norm, name)
+        rms.mean = arrays[f"vecnorm_{name}_mean"].copy()
+        rms.var = arrays[f"vecnorm_{name}_var"].copy()
+        rms.count = float(arrays[f"vecnorm_{name}_count"][0])
+    norm.returns = arrays["vecnorm_returns"].copy()
+    norm.old_obs = arrays["vecnorm_old_obs"].copy()
+    norm.old_reward = arrays["vecnorm_old_reward"].copy()
+
+
+def _sde_noise(model: Any) -> StateDependentNoiseDistribution | None:
+    """The gSDE noise distribution whose exploration matrices the model draws at each rollout start
+    (SAC's actor's, PPO's policy's), or None without gSDE."""
+    for owner in (getattr(model, "actor", None), getattr(model, "policy", None)):
+        dist = getattr(owner, "action_dist", None)
+        if isinstance(dist, StateDependentNoiseDistribution) and hasattr(dist, "exploration_mat"):
+            return dist
+    return None
+
+
+def restore_rollout_start(model: Any, saved: dict[str, Any]) -> None:
+    """Puts back what a rollout's start drew before the checkpoint was written: the torch generator
+    and gSDE's exploration matrices (``collect_rollouts`` draws them before ``on_rollout_start``, so
+    a resumed run's first rollout start would draw them again from the restored generator).
+
+    Args:
+        model: the resumed algorithm, at its first rollout start.
+        saved: :func:`load_checkpoint`'s ``extra["rollout_start"]``.
+    """
+    torch.set_rng_state(_torch_tensor(saved["torch_rng"]))
+    dist = _sde_noise(model)
+    if dist is not None and "exploration_mat" in saved:
+        like = dist.exploration_mat
+        dist.exploration_mat = torch.tensor(saved["exploration_mat"], dtype=like.dtype, device=like.device)
+        dist.exploration_matrices = torch.tensor(saved["exploration_matrices"], dtype=like.dtype,
+                                                 device=like.device)
+
+
 def _save_buffer(arrays: dict[str, np.ndarray], prefix: str, buffer: ReplayBuffer) -> None:
     # only the filled rows: SB3 preallocates the whole capacity (1e6 rows by default), which made a
     # BallPaddle checkpoint at 4,722 steps 360 MB
@@ -153,6 +221,13 @@ def save_checkpoint(folder: str | Path, model: Any, eval_env: VecEnv, callbacks:
         _save_buffer(arrays, "replay_", model.replay_buffer)
     if isinstance(getattr(model, "model_buffer", None), ReplayBuffer):
         _save_buffer(arrays, "model_", model.model_buffer)
+    norm = _vec_normalize(model.get_env())
+    if norm is not None:
+        _save_normalization(arrays, norm)
+    sde = _sde_noise(model)
+    if sde is not None:
+        arrays["sde_exploration_mat"] = sde.exploration_mat.detach().cpu().numpy()
+        arrays["sde_exploration_matrices"] = sde.exploration_matrices.detach().cpu().numpy()
     np.savez(tmp / BUFFERS, **arrays)  # type: ignore[arg-type]
     envs = _dummy(model.get_env()).envs
     recorders = [_recorder(e) for e in envs]
@@ -176,7 +251,9 @@ def save_checkpoint(folder: str | Path, model: Any, eval_env: VecEnv, callbacks:
 
 def load_checkpoint(folder: str | Path, model: Any, eval_env: VecEnv, callbacks: Sequence[BaseCallback]
                     ) -> tuple[Any, dict[str, Any]]:
-    """Loads a checkpoint into a freshly built run; returns the loaded model and the ``extra`` data.
+    """Loads a checkpoint into a freshly built run; returns the loaded model and the ``extra`` data,
+    with ``extra["rollout_start"]`` added: what :class:`CheckpointOnRollout` puts back at the
+    resumed run's first rollout start (:func:`restore_rollout_start`).
 
     Args:
         folder: the checkpoint folder.
@@ -199,6 +276,18 @@ def load_checkpoint(folder: str | Path, model: Any, eval_env: VecEnv, callbacks:
             _load_buffer(arrays, "model_", loaded.model_buffer)
         last_obs = arrays["last_obs"].copy()
         loaded._last_episode_starts = arrays["last_episode_starts"].copy()
+        rollout_start: dict[str, Any] = {"torch_rng": state["torch_rng"]}
+        if "sde_exploration_mat" in arrays:
+            rollout_start["exploration_mat"] = arrays["sde_exploration_mat"].copy()
+            rollout_start["exploration_matrices"] = arrays["sde_exploration_matrices"].copy()
+        norm = _vec_normalize(env)
+        if norm is not None:
+            if "vecnorm_returns" not in arrays:
+                raise RuntimeError("resuming: the run normalises its envs (VecNormalize) but the checkpoint "
+                                   "has no normalisation statistics")
+            _load_normalization(arrays, norm)
+    # the envs' own observations (a VecNormalize keeps them beside the normalised ones it returned)
+    raw_obs = last_obs if norm is None else np.asarray(norm.old_obs)
     # every training env back to the state it had: replay its last reset from the saved generator
     obs = []
     for e, before in zip(_dummy(env).envs, state["env_rng_before_reset"]):
@@ -210,7 +299,7 @@ def load_checkpoint(folder: str | Path, model: Any, eval_env: VecEnv, callbacks:
             e.unwrapped.np_random.bit_generator.state = before
             o, _ = e.reset()
         obs.append(o)
-    if not np.allclose(np.stack(obs).reshape(last_obs.shape), last_obs, rtol=0, atol=0):
+    if not np.allclose(np.stack(obs).reshape(raw_obs.shape), raw_obs, rtol=0, atol=0):
         raise RuntimeError("resuming: a training env's replayed reset does not give the saved observation "
                            "(does its reset draw from anything but its np_random?)")
     _dummy(env)._reset_seeds()  # the seeds were used by the first run's first reset
@@ -227,7 +316,7 @@ def load_checkpoint(folder: str | Path, model: Any, eval_env: VecEnv, callbacks:
     np.random.set_state(tuple(state["numpy_rng"]))  # type: ignore[arg-type]
     torch.set_rng_state(_torch_tensor(state["torch_rng"]))
     loaded.action_space.np_random.bit_generator.state = state["action_space_rng"]
-    return loaded, state["extra"]
+    return loaded, {**state["extra"], "rollout_start": rollout_start}
 
 
 def _python_rng() -> list[Any]:
@@ -275,11 +364,15 @@ class CheckpointOnRollout(BaseCallback):
         wall_time_s: a callable giving the run's wall time so far (s), kept in each checkpoint
             (``extra["wall_time_s"]``) so that a resumed run's summary counts the time before the
             interruption too; None keeps none.
+        rollout_start: a resumed run's ``extra["rollout_start"]`` from :func:`load_checkpoint`,
+            put back at its first rollout start (:func:`restore_rollout_start`).
     """
 
     def __init__(self, folder: str | Path, freq: int, eval_env: VecEnv, callbacks: Sequence[BaseCallback],
-                 last: int = 0, wall_time_s: Callable[[], float] | None = None) -> None:
+                 last: int = 0, wall_time_s: Callable[[], float] | None = None,
+                 rollout_start: dict[str, Any] | None = None) -> None:
         super().__init__()
+        self.rollout_start = rollout_start  # a resumed run's: put back at its first rollout start
         if freq < 1:
             raise ValueError(f"checkpoint freq must be >= 1, got {freq}")
         self.folder, self.freq, self.eval_env = Path(folder), int(freq), eval_env
@@ -290,6 +383,9 @@ class CheckpointOnRollout(BaseCallback):
 
     def _on_rollout_start(self) -> None:
         model = self.model
+        if self.rollout_start is not None:
+            restore_rollout_start(model, self.rollout_start)
+            self.rollout_start = None
         if model.num_timesteps - self.last < self.freq or model._last_obs is None:
             return
         # the envs' own word, not the algorithm's _last_episode_starts: SB3's off-policy algorithms
@@ -310,4 +406,5 @@ class CheckpointOnRollout(BaseCallback):
         return True
 
 
-__all__ = ["CheckpointOnRollout", "RecordResetRNG", "has_checkpoint", "load_checkpoint", "save_checkpoint"]
+__all__ = ["CheckpointOnRollout", "RecordResetRNG", "has_checkpoint", "load_checkpoint",
+           "restore_rollout_start", "save_checkpoint"]

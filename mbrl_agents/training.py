@@ -29,7 +29,7 @@ import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize, sync_envs_normalization
 
 import envs  # noqa: F401  - registers the mbrl/ env ids
 import mbrl_agents
@@ -205,6 +205,11 @@ def prepare(config: TrainConfig) -> PreparedRun:
                        wrapper_class=RecordResetRNG)
     eval_env = make_vec_env(config.env, n_envs=1, seed=config.seed + EVAL_SEED_OFFSET,
                             env_kwargs=env_kwargs)
+    norm = special.get("normalize")
+    if norm is not None:  # RL-Zoo's `normalize`: the evaluations see the training statistics, raw rewards
+        env = VecNormalize(env, **norm)
+        eval_env = VecNormalize(eval_env, training=False, norm_reward=False,
+                                **{k: v for k, v in norm.items() if k not in ("norm_reward", "gamma")})
     common: dict[str, Any] = dict(
         seed=config.seed,
         verbose=max(config.verbose - 1, 0),
@@ -360,6 +365,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
         )
         callbacks: list[BaseCallback] = [save_cfg, eval_cb, _PrintEpisodes(config.verbose)]
         resumed, last_checkpoint, before = False, 0, 0.0
+        extra: dict[str, Any] = {}
         if config.resume and config.checkpoint_dir and has_checkpoint(config.checkpoint_dir):
             model, extra = load_checkpoint(config.checkpoint_dir, model, run.eval_env, callbacks)
             resumed, last_checkpoint = True, int(extra["last_checkpoint"])
@@ -369,9 +375,11 @@ def train(config: TrainConfig) -> dict[str, Any]:
             if config.verbose:
                 print(f"resumed from {config.checkpoint_dir} at {model.num_timesteps} steps", flush=True)
         if config.checkpoint_dir and run.total_timesteps > 0:
+            at_start = extra.get("rollout_start") if resumed else None
             callbacks.append(CheckpointOnRollout(config.checkpoint_dir, config.checkpoint_freq, run.eval_env,
                                                  list(callbacks), last_checkpoint,
-                                                 wall_time_s=lambda: before + time.perf_counter() - start))
+                                                 wall_time_s=lambda: before + time.perf_counter() - start,
+                                                 rollout_start=at_start))
         remaining = run.total_timesteps - (model.num_timesteps if resumed else 0)
         if remaining > 0:
             model.learn(
@@ -390,6 +398,8 @@ def train(config: TrainConfig) -> dict[str, Any]:
                                   eval_cb.evaluations_length, metrics, strict=True)
         ]
         if not records or records[-1]["timesteps"] != model.num_timesteps:
+            if isinstance(run.eval_env, VecNormalize):  # the last evaluation sees the final statistics
+                sync_envs_normalization(model.get_env(), run.eval_env)
             records.append({"timesteps": int(model.num_timesteps),
                             **_evaluate(model, run.eval_env, config.eval_episodes)})
             if run.total_timesteps > 0:
@@ -402,6 +412,9 @@ def train(config: TrainConfig) -> dict[str, Any]:
     run_dir = save_cfg.run_dir if config.tensorboard_log else None  # else SB3 logs to a temp dir
     if config.save_path:
         model.save(config.save_path)
+        train_env = model.get_env()
+        if isinstance(train_env, VecNormalize):  # what the saved policy's inputs are normalised with
+            train_env.save(str(Path(config.save_path).with_suffix(".vecnormalize.pkl")))
         _write_yaml(Path(config.save_path).with_suffix(".config.yml"), run.resolved)
     model.get_env().close()  # type: ignore[union-attr]
     run.eval_env.close()

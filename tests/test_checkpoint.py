@@ -28,6 +28,15 @@ RUNS = {
     "mbpo": ("mbpo", "Pendulum-v1", ["learning_starts=100", TINY_ENSEMBLE, "model_train_freq=100",
                                      "rollouts_per_step=10", "gradient_steps=2",
                                      "policy_kwargs={net_arch: [32, 32]}"]),
+    # Pendulum-v1's PPO entry explores with gSDE, whose matrices are drawn at each rollout start;
+    # rollouts of 200 steps in one env start at the 200-step episodes' boundaries, where checkpoints fall
+    "ppo": ("ppo", "Pendulum-v1", ["n_envs=1", "n_steps=200", "batch_size=50", "n_epochs=2",
+                                   "policy_kwargs={net_arch: [32, 32]}"]),
+    # RL-Zoo's `normalize` (VecNormalize): its running statistics and discounted returns resume too
+    "ppo_normalized": ("ppo", "Pendulum-v1", ["normalize=true", "n_envs=1", "n_steps=200", "batch_size=50",
+                                              "n_epochs=2", "policy_kwargs={net_arch: [32, 32]}"]),
+    "sac_normalized": ("sac", "Pendulum-v1", ["normalize={norm_reward: false}", "learning_starts=100",
+                                              "policy_kwargs={net_arch: [32, 32]}"]),
     # trials of 100 steps (TrialLimit): checkpoints fall at trial starts, and a resumed run keeps them
     "pilco": ("pilco", "mbrl/PendulumSwingUp-v0", ["horizon=5", "n_basis=5", "max_evaluations=4",
                                                    "restarts=0", "trial_steps=100",
@@ -81,8 +90,12 @@ def test_a_killed_pets_run_resumes_to_the_uninterrupted_summary(tmp_path: Path) 
     kill_after_first_checkpoint_and_resume("pets", tmp_path)
 
 
+def test_a_killed_normalized_ppo_run_resumes_to_the_uninterrupted_summary(tmp_path: Path) -> None:
+    kill_after_first_checkpoint_and_resume("ppo_normalized", tmp_path)
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["ilqr", "sac", "td3", "mbpo", "pilco"])
+@pytest.mark.parametrize("name", ["ilqr", "sac", "td3", "ppo", "mbpo", "pilco", "sac_normalized"])
 def test_killed_runs_of_every_kind_resume_exactly(name: str, tmp_path: Path) -> None:
     kill_after_first_checkpoint_and_resume(name, tmp_path)
 

@@ -63,7 +63,11 @@ def build(spec: AlgoSpec, env_id: str, raw: dict[str, Any]) -> Any:
     try:
         n_actions = int(np.prod(env.action_space.shape))
         kwargs, special = resolve_hyperparams(spec, raw, n_actions)
-        assert set(special) <= {"n_timesteps", "n_envs", "_auto"}, special
+        assert set(special) <= {"n_timesteps", "n_envs", "normalize", "_auto"}, special
+        if "normalize" in special:  # VecNormalize's arguments, which it must take
+            from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+            VecNormalize(DummyVecEnv([lambda: gym.make(base, **env_kwargs)]), **special["normalize"])
         if "n_timesteps" in special:
             assert float(special["n_timesteps"]) > 0
         if "n_envs" in special:

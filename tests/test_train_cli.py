@@ -195,6 +195,48 @@ def test_shipped_hyperparams_are_rl_zoo_values() -> None:
     assert default_hyperparams(get_algo("sac"), "MountainCarContinuous-v0") == {"policy": "MlpPolicy"}
 
 
+def test_rl_zoo_mujoco_entries_normalize_and_are_checked() -> None:
+    from mbrl_agents.algos import default_hyperparams
+
+    ppo = get_algo("ppo")
+    cheetah = default_hyperparams(ppo, "HalfCheetah-v5")
+    assert cheetah["normalize"] is True and cheetah["learning_rate"] == 2.0633e-05
+    assert cheetah["policy_kwargs"]["net_arch"] == {"pi": [256, 256], "vf": [256, 256]}
+    _, special = resolve_hyperparams(ppo, cheetah, n_actions=6)
+    assert special["normalize"] == {"gamma": 0.98}  # the returns are discounted as the agent's
+    _, special = resolve_hyperparams(ppo, {"normalize": {"norm_reward": False}}, n_actions=1)
+    assert special["normalize"] == {"norm_reward": False}
+    assert resolve_hyperparams(ppo, {"normalize": False}, n_actions=1)[1]["normalize"] is None
+    with pytest.raises(HyperparameterError, match="normalize has no key 'clip'"):
+        resolve_hyperparams(ppo, {"normalize": {"clip": 5.0}}, n_actions=1)
+    with pytest.raises(HyperparameterError, match="normalize must be true, false or a mapping"):
+        resolve_hyperparams(ppo, {"normalize": "yes"}, n_actions=1)
+    with pytest.raises(HyperparameterError, match="is for SB3's model-free agents, not pets"):
+        resolve_hyperparams(get_algo("pets"), {"normalize": True}, n_actions=1)
+    td3 = default_hyperparams(get_algo("td3"), "HalfCheetah-v5")
+    assert td3["learning_starts"] == 10000 and td3["noise_std"] == 0.1
+
+
+def test_normalize_wraps_training_and_evaluation_and_is_saved(tmp_path: Path) -> None:
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from mbrl_agents.training import prepare
+
+    hyper = {"normalize": True, "n_envs": 1, "n_steps": 64, "batch_size": 32, "n_epochs": 1}
+    run = prepare(TrainConfig(algo="ppo", env="Pendulum-v1", hyperparams=hyper))
+    train_env, eval_env = run.model.get_env(), run.eval_env
+    assert isinstance(train_env, VecNormalize) and train_env.training and train_env.norm_reward
+    assert train_env.gamma == 0.9  # Pendulum-v1's PPO gamma
+    assert isinstance(eval_env, VecNormalize) and not eval_env.training and not eval_env.norm_reward
+    save = tmp_path / "ppo.zip"
+    summary = train(TrainConfig(algo="ppo", env="Pendulum-v1", hyperparams=hyper, total_timesteps=128,
+                                eval_freq=0, eval_episodes=1, save_path=str(save)))
+    stats = VecNormalize.load(str(tmp_path / "ppo.vecnormalize.pkl"), run.eval_env.venv)
+    assert stats.obs_rms.count > 128  # the statistics of the 128 training steps (+ epsilon)
+    # the evaluation's return is the env's own: Pendulum's rewards lie in [-16.3, 0] per step
+    assert -16.3 * 200 <= summary["final_return_mean"] <= 0 and summary["eval"][-1]["length_mean"] == 200
+
+
 class _CountingEnv(gym.Env[np.ndarray, np.ndarray]):
     """Episodes of 3, 5, 3, 5, ... steps whose info counts ``hits`` = steps so far (a per-episode count)."""
 

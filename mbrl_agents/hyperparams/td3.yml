@@ -14,5 +14,19 @@ Pendulum-v1: &pendulum
   policy_kwargs:
     net_arch: [400, 300]
 mbrl/PendulumSwingUp-v0: *pendulum
+# HalfCheetah: RL-Zoo's MuJoCo entry (HalfCheetah-v4, rl_zoo3 2.9.2); the other MuJoCo tasks of
+# issue 14 have no published TD3 entry and use `default` (SB3's defaults).
+HalfCheetah-v5:
+  n_timesteps: 1000000
+  policy: MlpPolicy
+  learning_starts: 10000
+  noise_type: normal
+  noise_std: 0.1
+  train_freq: 1
+  gradient_steps: 1
+  learning_rate: 1.0e-3
+  batch_size: 256
+  policy_kwargs:
+    net_arch: [400, 300]
 default:
   policy: MlpPolicy
