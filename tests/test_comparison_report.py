@@ -72,6 +72,16 @@ def test_the_statistics_compare_the_env_set_most_algos_share() -> None:
     assert scored_tasks(one_seed, refs) == (["pets", "sac"], ["E", "F"])
 
 
+def test_between_env_sets_of_equal_coverage_more_shared_seeds_win() -> None:
+    refs = {"A": REFS["E"], "C": REFS["E"], "S": REFS["E"]}
+    # {A, S}: pets and sac, 3 seeds; {C, S}: td3 and ppo, 2 seeds -- 4 pairs each, 2 algos, 2 envs
+    data = [summary(a, s, [(100, -50.0)], env=e) for a in ("pets", "sac") for e in "AS" for s in range(3)]
+    data += [summary(a, s, [(100, -50.0)], env=e) for a in ("td3", "ppo") for e in "CS" for s in range(2)]
+    assert scored_tasks(data, refs) == (["pets", "sac"], ["A", "S"])  # by name alone {C, S} won
+    data += [summary(a, 2, [(100, -50.0)], env=e) for a in ("td3", "ppo") for e in "CS"]
+    assert scored_tasks(data, refs) == (["ppo", "td3"], ["C", "S"])  # 3 seeds each: the names decide
+
+
 def test_checkpoint_scores_take_each_run_s_last_evaluation_before_the_checkpoint() -> None:
     steps, scores = checkpoint_scores(sweep(), REFS, "pets", ["E"], [0, 1, 2])
     assert steps.tolist() == [100, 200, 500, 800]  # both ends and the 1-2-5 steps between

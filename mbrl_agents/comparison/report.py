@@ -79,8 +79,9 @@ def scored_tasks(summaries: Sequence[Mapping[str, Any]],
 
     Stratified bootstraps need every algorithm on the same tasks. Among the env sets that some
     learning algo ran with at least 2 seeds (envs with references only), the one that covers the
-    most ``(algo, env)`` pairs wins (ties: more algos, then more envs, then the names); the algos
-    are those that ran all of its envs. A sweep where one algo ran everything and others only part
+    most ``(algo, env)`` pairs wins (ties: more algos, then more envs, then more seeds shared by
+    all of them -- more runs per pair --, then the names); the algos are those that ran all of
+    its envs. A sweep where one algo ran everything and others only part
     is therefore compared on the part the most of them share; the others are named as left out.
 
     Agents that do not learn (the oracles and the random agent: budget 0) are left out; they define
@@ -91,10 +92,11 @@ def scored_tasks(summaries: Sequence[Mapping[str, Any]],
     # a bootstrap over runs needs at least 2 of them: a pair with one seed does not count
     ran = {a: frozenset(e for (b, e), rs in grouped.items() if b == a and e in references
                         and len({r["seed"] for r in rs}) >= 2) for a in learning}
-    best: tuple[tuple[int, int, int, tuple[str, ...]], list[str], list[str]] | None = None
+    best: tuple[tuple[int, int, int, int, tuple[str, ...]], list[str], list[str]] | None = None
     for envs in {s for s in ran.values() if s}:
         algos = [a for a in learning if envs <= ran[a]]
-        key = (len(envs) * len(algos), len(algos), len(envs), tuple(sorted(envs)))
+        seeds = len(_shared_seeds(grouped, algos, sorted(envs)))
+        key = (len(envs) * len(algos), len(algos), len(envs), seeds, tuple(sorted(envs)))
         if best is None or key > best[0]:
             best = (key, algos, sorted(envs))
     return ([], []) if best is None else (best[1], best[2])
