@@ -68,7 +68,7 @@ class PETSPolicy(MPCPolicy):
         else:
             values["init_std"] = (0.5 * half).tolist()
             # the executed plan is the best sample: its own rollout gives the logged predicted
-            # return, and the fresh one of the planner's default would cost 13-20 % of a decision
+            # return, and the fresh one of the planner's default cost about a third of a decision
             if self.planner_overrides.get("return_best", cfg_cls.return_best):
                 values["fresh_rollout"] = False
         self.config = build_config(cfg_cls, {**values, **self.planner_overrides}, planner)

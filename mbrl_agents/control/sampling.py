@@ -78,8 +78,8 @@ class _CrossEntropyConfig(_SamplerConfig):
     """Roll the returned plan out once more for its ``X`` and ``cost`` (new particles: an unbiased
     estimate of its cost). False (needs ``return_best``) returns the best sample's own rollout
     and cost from the iteration that found it, the lowest of the sampled costs and so an
-    optimistic one, and saves that rollout: an eighth to a fifth of a three-iteration decision
-    (a batch of ``particles`` rows costs nearly what ``population x particles`` do on a CPU)."""
+    optimistic one, and saves that rollout: about a third of a three-iteration PETS decision on a
+    CPU, where a batch of ``particles`` rows costs nearly what ``population x particles`` do."""
 
     def __post_init__(self) -> None:
         _check_common(self, type(self).__name__)
