@@ -44,7 +44,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.distributions import StateDependentNoiseDistribution
 from stable_baselines3.common.running_mean_std import RunningMeanStd
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper, VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize, unwrap_vec_normalize
 
 from mbrl_agents.configs import plain
 
@@ -104,15 +104,6 @@ def _dummy(venv: VecEnv) -> DummyVecEnv:
     if not isinstance(venv, DummyVecEnv):
         raise TypeError(f"checkpoints need a DummyVecEnv, got {type(venv).__name__}")
     return venv
-
-
-def _vec_normalize(venv: VecEnv) -> VecNormalize | None:
-    """The ``VecNormalize`` in a wrapper chain, or None."""
-    while isinstance(venv, VecEnvWrapper):
-        if isinstance(venv, VecNormalize):
-            return venv
-        venv = venv.venv
-    return None
 
 
 def _save_normalization(arrays: dict[str, np.ndarray], norm: VecNormalize) -> None:
@@ -221,7 +212,7 @@ def save_checkpoint(folder: str | Path, model: Any, eval_env: VecEnv, callbacks:
         _save_buffer(arrays, "replay_", model.replay_buffer)
     if isinstance(getattr(model, "model_buffer", None), ReplayBuffer):
         _save_buffer(arrays, "model_", model.model_buffer)
-    norm = _vec_normalize(model.get_env())
+    norm = unwrap_vec_normalize(model.get_env())
     if norm is not None:
         _save_normalization(arrays, norm)
     sde = _sde_noise(model)
@@ -280,7 +271,7 @@ def load_checkpoint(folder: str | Path, model: Any, eval_env: VecEnv, callbacks:
         if "sde_exploration_mat" in arrays:
             rollout_start["exploration_mat"] = arrays["sde_exploration_mat"].copy()
             rollout_start["exploration_matrices"] = arrays["sde_exploration_matrices"].copy()
-        norm = _vec_normalize(env)
+        norm = unwrap_vec_normalize(env)
         if norm is not None:
             if "vecnorm_returns" not in arrays:
                 raise RuntimeError("resuming: the run normalises its envs (VecNormalize) but the checkpoint "
