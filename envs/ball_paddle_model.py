@@ -31,6 +31,8 @@ residual spread of the ball dims in flight and at contacts becomes the structure
 from __future__ import annotations
 
 import math
+import os
+import warnings
 from typing import Any
 
 import torch
@@ -118,7 +120,17 @@ class BallPaddleStructure:
         kappa = self.slip_removed if slip_removed is None else slip_removed
         if any(isinstance(v, Tensor) for v in (e, tc, kappa)):  # a grid of parameters: every row
             return self._step(x, paddle_next, e, tc, kappa)
-        # the planners' case: only rows whose ball comes near the paddle need the contact model
+        # the planners' case: only rows whose ball comes near the paddle need the contact model --
+        # all rows in one compiled kernel where torch.compile works (no gradients, no functorch)
+        fused = _compiled() if _plain(x) and _plain(paddle_next) else None
+        if fused is not None:
+            t, powers, drop = self._grid(x)
+            try:
+                return fused(x, paddle_next, self._param(e, x), self._param(tc, x), self._param(kappa, x),
+                             t, powers, drop, FRAME_SKIP, PHYSICS_STEP, GRAVITY, BALL_RADIUS,
+                             PADDLE_RADIUS, NEAR_GAP, FALL_DEPTH)
+            except Exception as err:  # noqa: BLE001 -- e.g. no C++ compiler: the scripted path instead
+                _compile_failed(err)
         free = _free_flight(x, FRAME_SKIP, PHYSICS_STEP, GRAVITY)
         gap0 = x[..., 2] - BALL_RADIUS - x[..., 11]
         gap1 = free[..., 2] - BALL_RADIUS - paddle_next[..., 2]
@@ -135,12 +147,12 @@ class BallPaddleStructure:
               kappa: Tensor | float) -> tuple[Tensor, Tensor]:
         """:meth:`ball_next` on every row (flight and contacts), in TorchScript (:func:`_contact_step`)."""
         t, powers, drop = self._grid(x)
+        return _scripted()(x, paddle_next, self._param(e, x), self._param(tc, x), self._param(kappa, x),
+                           t, powers, drop, FRAME_SKIP, PHYSICS_STEP, GRAVITY, BALL_RADIUS, PADDLE_RADIUS)
 
-        def param(v: Tensor | float) -> Tensor:
-            return torch.as_tensor(v, dtype=x.dtype, device=x.device)
-
-        return _scripted()(x, paddle_next, param(e), param(tc), param(kappa), t, powers, drop, FRAME_SKIP,
-                           PHYSICS_STEP, GRAVITY, BALL_RADIUS, PADDLE_RADIUS)
+    @staticmethod
+    def _param(v: Tensor | float, ref: Tensor) -> Tensor:
+        return torch.as_tensor(v, dtype=ref.dtype, device=ref.device)
 
     def complete(self, x: Tensor, u: Tensor, learned_next: Tensor) -> tuple[Tensor, Tensor]:
         """The next observation ``(..., 21)`` from the arm's next dims 9-20, and the ball's noise."""
@@ -248,8 +260,9 @@ def _contact_step(x: Tensor, paddle_next: Tensor, e: Tensor, tc: Tensor, kappa: 
     ``e``, ``tc`` and ``kappa`` are tensors that broadcast against the batch (0-dim for one value);
     ``t``, ``powers`` and ``drop`` are :meth:`BallPaddleStructure._grid`; ``S`` physics steps of
     ``h`` s per env step, gravity ``g``, ball radius ``R``, paddle radius ``radius`` (TorchScript
-    takes no globals). Compiled by TorchScript on first use (:func:`_scripted`): in eager mode its
-    ~150 small tensor ops cost more than the arm's ensemble.
+    takes no globals). Compiled on first use, by TorchScript (:func:`_scripted`: identification,
+    gradients) or inside :func:`_near_step` by ``torch.compile`` (:func:`_compiled`: the
+    planners): in eager mode its ~150 small tensor ops cost more than the arm's ensemble.
     """
     T = S * h
     pb, vb, wb = x[..., 0:3], x[..., 3:6], x[..., 6:9]
@@ -316,7 +329,50 @@ def _contact_step(x: Tensor, paddle_next: Tensor, e: Tensor, tc: Tensor, kappa: 
     return torch.where(touch[..., None], bounced, _free_flight(x, S, h, g)), touch
 
 
+def _near_step(x: Tensor, paddle_next: Tensor, e: Tensor, tc: Tensor, kappa: Tensor, t: Tensor,
+               powers: Tensor, drop: Tensor, S: int, h: float, g: float, R: float, radius: float,
+               near_gap: float, fall_depth: float) -> tuple[Tensor, Tensor]:
+    """:meth:`BallPaddleStructure.ball_next`'s planner path on every row at once: the contact model
+    where the ball comes within ``near_gap`` of the paddle (and is not below it by more than
+    ``fall_depth`` plus its diameter), free flight elsewhere -- the same numbers as selecting the
+    near rows, without the selection (what :func:`_compiled` fuses into one kernel)."""
+    free = _free_flight(x, S, h, g)
+    gap0 = x[..., 2] - R - x[..., 11]
+    gap1 = free[..., 2] - R - paddle_next[..., 2]
+    near = (torch.minimum(gap0, gap1) < near_gap) & (gap0 > -(fall_depth + 2 * R))
+    ball, touch = _contact_step(x, paddle_next, e, tc, kappa, t, powers, drop, S, h, g, R, radius)
+    return torch.where(near[..., None], ball, free), touch & near
+
+
+#: Set to ``0`` to keep the planners' ball step in TorchScript instead of ``torch.compile``.
+COMPILE_ENV = "MBRL_AGENTS_COMPILE"
+_COMPILED: list[Any] = []  # [fn] once compiled, [None] where compiling is off or failed
 _SCRIPTED: list[Any] = []
+
+
+def _plain(x: Tensor) -> bool:
+    """Whether ``x`` is an ordinary tensor outside autograd (what the compiled kernel is for)."""
+    return not (torch.is_grad_enabled() and x.requires_grad) \
+        and not torch._C._functorch.is_functorch_wrapped_tensor(x)
+
+
+def _compiled() -> Any:
+    """:func:`_near_step` under ``torch.compile`` (one fused kernel for its ~170 small ops: a
+    PETS decision on BallPaddle-v0 spends about half as long in the ball's physics as with
+    TorchScript; bench section ``ball_paddle_agents``), or None where :data:`COMPILE_ENV` is
+    ``0`` or compiling failed."""
+    if not _COMPILED:
+        off = os.environ.get(COMPILE_ENV, "1").strip().lower() in ("0", "false", "no", "off")
+        _COMPILED.append(None if off else torch.compile(_near_step, dynamic=True))
+    return _COMPILED[0]
+
+
+def _compile_failed(err: Exception) -> None:
+    """Falls back to TorchScript for the rest of the process, with one warning."""
+    _COMPILED[:] = [None]
+    warnings.warn(f"torch.compile failed for the ball's physics ({type(err).__name__}: {err}); "
+                  f"using TorchScript instead (set {COMPILE_ENV}=0 to skip the attempt)",
+                  RuntimeWarning, stacklevel=3)
 
 
 def _scripted() -> Any:

@@ -14,6 +14,7 @@ import torch
 pytest.importorskip("mujoco")
 
 import envs  # noqa: E402,F401  - registers mbrl/ ids
+import envs.ball_paddle_model as bpm  # noqa: E402
 from envs.ball_paddle import BALL_RADIUS, GRAVITY, PADDLE_RADIUS  # noqa: E402
 from envs.ball_paddle_model import BallPaddleStructure  # noqa: E402
 from envs.ball_paddle_scripted import ScriptedJuggler  # noqa: E402
@@ -108,6 +109,65 @@ def test_identification_recovers_known_parameters() -> None:
     assert fitted.restitution == pytest.approx(0.7, abs=1e-9)
     assert fitted.contact_time == pytest.approx(0.005, abs=1e-9)
     assert fitted.slip_removed == pytest.approx(0.24, abs=1e-9)
+
+
+def _near_rows_reference(st: BallPaddleStructure, x: torch.Tensor,
+                         p1: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The planners' path with the compiled kernel switched off (TorchScript on the near rows)."""
+    saved = list(bpm._COMPILED)
+    bpm._COMPILED[:] = [None]
+    try:
+        return st.ball_next(x, p1)
+    finally:
+        bpm._COMPILED[:] = saved
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_compiled_planner_step_equals_the_scripted_one(dtype: torch.dtype) -> None:
+    obs, _, nxt, _, _, _ = _juggling()
+    st = BallPaddleStructure()
+    # copies: _juggling is cached
+    x, p1 = torch.tensor(obs, dtype=dtype), torch.tensor(nxt[:, 9:15], dtype=dtype)
+    x[:40, 2] = x[:40, 11] - 0.2  # balls far below the paddle: terminal, no contact model
+    x = x[:1200].reshape(60, 20, 21)  # the planners' (population, particles, dims) layout
+    p1 = p1[:1200].reshape(60, 20, 6)
+    ball, touch = st.ball_next(x, p1)
+    ref_ball, ref_touch = _near_rows_reference(st, x, p1)
+    assert bool(touch.any()) and not bool(touch.reshape(-1)[:40].any())
+    assert torch.equal(touch, ref_touch)
+    torch.testing.assert_close(ball, ref_ball, rtol=0, atol=1e-12 if dtype == torch.float64 else 1e-5)
+
+
+def test_compile_failure_falls_back_with_a_warning(monkeypatch: pytest.MonkeyPatch) -> None:
+    obs, _, nxt, _, _, _ = _juggling()
+    st = BallPaddleStructure()
+    x, p1 = torch.as_tensor(obs[:300]), torch.as_tensor(nxt[:300, 9:15])
+    ref = _near_rows_reference(st, x, p1)
+
+    def broken(*args: object) -> None:
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(bpm, "_COMPILED", [broken])
+    with pytest.warns(RuntimeWarning, match="no C\\+\\+ compiler"):
+        ball, touch = st.ball_next(x, p1)
+    assert bpm._COMPILED == [None]  # the rest of the process stays on TorchScript
+    assert torch.equal(ball, ref[0]) and torch.equal(touch, ref[1])
+    # switched off by the environment variable, nothing is compiled
+    monkeypatch.setattr(bpm, "_COMPILED", [])
+    monkeypatch.setenv(bpm.COMPILE_ENV, "0")
+    assert bpm._compiled() is None
+
+
+def test_gradients_take_the_scripted_path() -> None:
+    obs, _, nxt, _, _, bounces = _juggling()
+    st = BallPaddleStructure()
+    rows = np.flatnonzero(bounces > 0)[:20]
+    x = torch.as_tensor(obs[rows]).requires_grad_(True)
+    p1 = torch.as_tensor(nxt[rows, 9:15])
+    ball, touch = st.ball_next(x, p1)
+    assert bool(touch.all())
+    (grad,) = torch.autograd.grad(ball[:, 5].sum(), x)
+    assert torch.isfinite(grad).all() and float(grad[:, 5].abs().sum()) > 0  # vz after depends on vz before
 
 
 def test_a_ball_beside_the_paddle_falls_through() -> None:
