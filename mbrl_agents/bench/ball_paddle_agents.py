@@ -6,8 +6,8 @@
   a ball--paddle contact (the ball's vertical velocity changes by more than 0.05 m/s beyond
   gravity's). Errors are RMSEs in units of the spread of each dim's one-step change.
 - ``decision``: a PETS decision at the shipped BallPaddle settings (``joint_acc``), plain and
-  structured (and structured with the smaller :data:`SMALLER_POPULATIONS` and with the narrower
-  arm ensemble :data:`NARROW_ARM`, also in ``accuracy``), beside ``Pendulum-v1``
+  structured (and structured with the smaller :data:`SMALLER_POPULATIONS`, with the narrower
+  arm ensemble :data:`NARROW_ARM`, also in ``accuracy``, and with both), beside ``Pendulum-v1``
   at its shipped settings; closed loop on the real env after a
   fit on random transitions. Target (issue 15): 50 ms where the ``Pendulum-v1`` decision takes
   30 ms, i.e. at most 5/3 of it on the same machine.
@@ -162,7 +162,9 @@ def bench_ball_paddle_agents(opts: Opts) -> list[Row]:
     sizes = [(None, settings["population"], shipped), ("ball_paddle", settings["population"], shipped)]
     if not opts.quick:
         sizes += [("ball_paddle", p, shipped) for p in SMALLER_POPULATIONS]
-        sizes.append(("ball_paddle", settings["population"], {**shipped, "hidden": list(NARROW_ARM)}))
+        narrow = {**shipped, "hidden": list(NARROW_ARM)}
+        sizes += [("ball_paddle", settings["population"], narrow)]
+        sizes += [("ball_paddle", p, narrow) for p in SMALLER_POPULATIONS]
     for structure, population, ens in sizes:
         times = _decisions(ENV, {"action_mode": MODE}, {**settings, "structure": structure,
                                                          "population": population, "ensemble": ens},

@@ -4,11 +4,13 @@
 # runs already in results/ball_paddle are skipped (finished) or resumed (checkpointed):
 #   python scripts/compare.py run --config results/ball_paddle/sweep.yml --out results/ball_paddle --jobs 2
 # then `python scripts/compare.py report results/ball_paddle` (the variant table).
-algos: [pets, sac]
+# The sparse reward (issue 15: "for the best agent") is PETS' alone, MBPO runs every action mode.
+algos: [pets, mbpo, sac]
 envs:
   - mbrl/BallPaddle-v0@action_mode=joint_acc
   - mbrl/BallPaddle-v0@action_mode=opspace_acc
   - mbrl/BallPaddle-v0@action_mode=torque
+  - mbrl/BallPaddle-v0@action_mode=joint_acc,reward_type=sparse
 seeds: [0, 1, 2]
 total_timesteps: 10000
 budgets:
@@ -18,3 +20,6 @@ budgets:
     mbrl/BallPaddle-v0@action_mode=torque: 100000
 eval_freq: 1000
 eval_episodes: 3
+skip:
+  mbpo: ["mbrl/BallPaddle-v0@action_mode=joint_acc,reward_type=sparse"]
+  sac: ["mbrl/BallPaddle-v0@action_mode=joint_acc,reward_type=sparse"]
