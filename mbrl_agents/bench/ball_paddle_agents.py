@@ -38,8 +38,11 @@ DECISION_RATIO_TARGET = 50.0 / 30.0
 #: 100 (results/ball_paddle/README.md, "planner size").
 SMALLER_POPULATIONS = (50,)
 #: A narrower arm ensemble measured beside the shipped one (3 x 128, the automatic width for a
-#: 21-D state): Pendulum-v1's width. Its one-step error and decision time are in the bench; it has
-#: not been run through a 10,000-step study (results/ball_paddle), so the shipped settings keep 128.
+#: 21-D state): Pendulum-v1's width. Its one-step error and decision time are in the bench. With
+#: population 50 it ran one 10,000-step seed (results/ball_paddle/README.md, "A faster planner"):
+#: 9.3 bounces per episode at 10,000 steps like the shipped settings' seed 0, but its first
+#: 500-step episode with >= 10 bounces came at 10,000 steps instead of 1,000, so the shipped
+#: settings keep 128 and 100.
 NARROW_ARM = (64, 64, 64)
 REFIT_TARGET_S = 2.0
 
