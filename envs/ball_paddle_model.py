@@ -357,10 +357,10 @@ def _plain(x: Tensor) -> bool:
 
 
 def _compiled() -> Any:
-    """:func:`_near_step` under ``torch.compile`` (one fused kernel for its ~170 small ops: a
-    PETS decision on BallPaddle-v0 spends about half as long in the ball's physics as with
-    TorchScript; bench section ``ball_paddle_agents``), or None where :data:`COMPILE_ENV` is
-    ``0`` or compiling failed."""
+    """:func:`_near_step` under ``torch.compile`` (one fused kernel for its ~170 small ops: on
+    50-500 rows 0.22-0.32 ms a call against TorchScript's 0.64-0.84 ms on as many rows, a
+    PETS decision on BallPaddle-v0 181 -> 164 ms; one thread, two other jobs on the 2 cores), or
+    None where :data:`COMPILE_ENV` is ``0`` or compiling failed."""
     if not _COMPILED:
         off = os.environ.get(COMPILE_ENV, "1").strip().lower() in ("0", "false", "no", "off")
         _COMPILED.append(None if off else torch.compile(_near_step, dynamic=True))

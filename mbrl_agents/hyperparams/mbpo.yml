@@ -33,7 +33,7 @@ default:
 # the world model of PETS' entry (structure ball_paddle: the ball as known physics, the ensemble
 # learns the arm; 5 x 3 x 128, warm-started refits every 250 steps) under SAC's default learner
 # (3e-4, 2 x 256). Branches grow from 1 to 10 model steps between env steps 1,000 and 5,000: the
-# pendulum's schedule stretched to the 10,000-step budget (10 steps = 0.2 s, most of one flight).
+# pendulum's schedule stretched to the 10,000-step budget (10 steps = 0.2 s, under half a flight).
 mbrl/BallPaddle-v0: &ball_paddle
   policy: MlpPolicy
   learning_starts: 200
