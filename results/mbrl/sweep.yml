@@ -11,7 +11,7 @@ budgets:
   lqr: {mbrl/LinearQuadratic-v0: 200}
 skip:
   pets: [mbrl/LinearQuadratic-v0]
-  ilqr: [Pendulum-v1, mbrl/LinearQuadratic-v0]
+  ilqr: [mbrl/LinearQuadratic-v0]
   lqr: [Pendulum-v1, mbrl/PendulumSwingUp-v0]  # LQR where the system is linear
 evaluations:
   "*":
