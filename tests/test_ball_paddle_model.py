@@ -4,6 +4,7 @@ ensemble around it (mbrl_agents.models.structured), checked against MuJoCo's own
 from __future__ import annotations
 
 import io
+import warnings
 from functools import cache
 
 import gymnasium as gym
@@ -131,7 +132,11 @@ def test_compiled_planner_step_equals_the_scripted_one(dtype: torch.dtype) -> No
     x[:40, 2] = x[:40, 11] - 0.2  # balls far below the paddle: terminal, no contact model
     x = x[:1200].reshape(60, 20, 21)  # the planners' (population, particles, dims) layout
     p1 = p1[:1200].reshape(60, 20, 6)
-    ball, touch = st.ball_next(x, p1)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ball, touch = st.ball_next(x, p1)
+    if bpm._COMPILED == [None]:  # not a pass by comparing TorchScript with itself
+        pytest.skip(f"torch.compile is not available here: {[str(w.message) for w in caught]}")
     ref_ball, ref_touch = _near_rows_reference(st, x, p1)
     assert bool(touch.any()) and not bool(touch.reshape(-1)[:40].any())
     assert torch.equal(touch, ref_touch)
@@ -158,9 +163,14 @@ def test_compile_failure_falls_back_with_a_warning(monkeypatch: pytest.MonkeyPat
     assert bpm._compiled() is None
 
 
-def test_gradients_take_the_scripted_path() -> None:
+def test_gradients_take_the_scripted_path(monkeypatch: pytest.MonkeyPatch) -> None:
     obs, _, nxt, _, _, bounces = _juggling()
     st = BallPaddleStructure()
+
+    def not_for_gradients(*args: object) -> None:
+        raise AssertionError("the compiled kernel was called on a tensor that requires grad")
+
+    monkeypatch.setattr(bpm, "_COMPILED", [not_for_gradients])
     rows = np.flatnonzero(bounces > 0)[:20]
     x = torch.as_tensor(obs[rows]).requires_grad_(True)
     p1 = torch.as_tensor(nxt[rows, 9:15])
@@ -168,6 +178,7 @@ def test_gradients_take_the_scripted_path() -> None:
     assert bool(touch.all())
     (grad,) = torch.autograd.grad(ball[:, 5].sum(), x)
     assert torch.isfinite(grad).all() and float(grad[:, 5].abs().sum()) > 0  # vz after depends on vz before
+    assert bpm._COMPILED == [not_for_gradients]  # not called, so no fallback either
 
 
 def test_a_ball_beside_the_paddle_falls_through() -> None:
