@@ -132,10 +132,7 @@ class BallPaddleStructure:
             except Exception as err:  # noqa: BLE001 -- e.g. no C++ compiler: the scripted path instead
                 _compile_failed(err)
         free = _free_flight(x, FRAME_SKIP, PHYSICS_STEP, GRAVITY)
-        gap0 = x[..., 2] - BALL_RADIUS - x[..., 11]
-        gap1 = free[..., 2] - BALL_RADIUS - paddle_next[..., 2]
-        # (a ball already below the paddle has ended the episode: it only falls on)
-        near = (torch.minimum(gap0, gap1) < NEAR_GAP) & (gap0 > -(FALL_DEPTH + 2 * BALL_RADIUS))
+        near = _near(x, free, paddle_next, BALL_RADIUS, NEAR_GAP, FALL_DEPTH)
         touch = torch.zeros_like(near)
         if not bool(near.any()):
             return free, touch
@@ -329,6 +326,16 @@ def _contact_step(x: Tensor, paddle_next: Tensor, e: Tensor, tc: Tensor, kappa: 
     return torch.where(touch[..., None], bounced, _free_flight(x, S, h, g)), touch
 
 
+def _near(x: Tensor, free: Tensor, paddle_next: Tensor, R: float, near_gap: float,
+          fall_depth: float) -> Tensor:
+    """Rows ``(...)`` whose ball underside comes within ``near_gap`` of the paddle's plane at the
+    start or the end of the step in flight (``free``), unless the ball is already below the paddle
+    by more than ``fall_depth`` plus its diameter: that ball has ended the episode, it only falls on."""
+    gap0 = x[..., 2] - R - x[..., 11]
+    gap1 = free[..., 2] - R - paddle_next[..., 2]
+    return (torch.minimum(gap0, gap1) < near_gap) & (gap0 > -(fall_depth + 2 * R))
+
+
 def _near_step(x: Tensor, paddle_next: Tensor, e: Tensor, tc: Tensor, kappa: Tensor, t: Tensor,
                powers: Tensor, drop: Tensor, S: int, h: float, g: float, R: float, radius: float,
                near_gap: float, fall_depth: float) -> tuple[Tensor, Tensor]:
@@ -337,9 +344,7 @@ def _near_step(x: Tensor, paddle_next: Tensor, e: Tensor, tc: Tensor, kappa: Ten
     ``fall_depth`` plus its diameter), free flight elsewhere -- the same numbers as selecting the
     near rows, without the selection (what :func:`_compiled` fuses into one kernel)."""
     free = _free_flight(x, S, h, g)
-    gap0 = x[..., 2] - R - x[..., 11]
-    gap1 = free[..., 2] - R - paddle_next[..., 2]
-    near = (torch.minimum(gap0, gap1) < near_gap) & (gap0 > -(fall_depth + 2 * R))
+    near = _near(x, free, paddle_next, R, near_gap, fall_depth)
     ball, touch = _contact_step(x, paddle_next, e, tc, kappa, t, powers, drop, S, h, g, R, radius)
     return torch.where(near[..., None], ball, free), touch & near
 
