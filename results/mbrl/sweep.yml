@@ -5,7 +5,8 @@
 #   python scripts/compare.py run --config results/mbrl/sweep.yml --out results/mbrl
 algos: [pets, ilqr, lqr]
 envs: [Pendulum-v1, mbrl/PendulumSwingUp-v0, mbrl/LinearQuadratic-v0]
-seeds: [0, 1, 2]
+# 5 seeds (issue 16: "5 seeds wherever the budget allows": these runs take 7-260 s each)
+seeds: [0, 1, 2, 3, 4]
 total_timesteps: 600
 budgets:
   lqr: {mbrl/LinearQuadratic-v0: 200}
