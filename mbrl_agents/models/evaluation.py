@@ -50,7 +50,7 @@ def open_loop_errors(step: MeanStep, obs: Tensor, act: Tensor, horizons: Sequenc
     with torch.no_grad():
         # every start 0..T-1 in one batch; row i is held once its window runs past the episode
         x = obs[:T].clone()
-        idx = torch.arange(T)
+        idx = torch.arange(T, device=obs.device)
         for j in range(1, kmax + 1):
             live = idx + j <= T  # rows whose j-th action exists
             u = act[torch.clamp(idx + j - 1, max=T - 1)]
@@ -69,7 +69,7 @@ def open_loop_errors(step: MeanStep, obs: Tensor, act: Tensor, horizons: Sequenc
 def windows_with(flags: Tensor, k: int) -> Tensor:
     """``(T - k + 1,)`` bools: window ``[i, i + k)`` of the ``(T,)`` step ``flags`` holds a True one."""
     f = flags.to(torch.float32)[None, None]
-    return torch.nn.functional.conv1d(f, torch.ones(1, 1, k))[0, 0] > 0
+    return torch.nn.functional.conv1d(f, torch.ones(1, 1, k, device=flags.device))[0, 0] > 0
 
 
 __all__ = ["MeanStep", "open_loop_errors", "windows_with"]
