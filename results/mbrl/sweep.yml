@@ -5,7 +5,7 @@
 #   python scripts/compare.py run --config results/mbrl/sweep.yml --out results/mbrl
 algos: [pets, ilqr, lqr]
 envs: [Pendulum-v1, mbrl/PendulumSwingUp-v0, mbrl/LinearQuadratic-v0]
-# 5 seeds (issue 16: "5 seeds wherever the budget allows": these runs take 7-260 s each)
+# 5 seeds (issue 16: "5 seeds wherever the budget allows": these runs took 3-433 s each here)
 seeds: [0, 1, 2, 3, 4]
 total_timesteps: 600
 budgets:
