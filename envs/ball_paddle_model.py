@@ -56,6 +56,9 @@ SLIP_GRID = (0.0, 1.0, 51)
 #: ``T |v0 - v1| / 8`` (the paddle's cubic overshoots its chord by that), 2 mm at a velocity change
 #: of 0.8 m/s in one step (40 m/s^2, the largest commanded acceleration).
 NEAR_GAP = 0.01
+#: A recorded env step holds a ball--paddle contact where the ball's vertical velocity changes by
+#: more than this (m/s) beyond gravity's change (:func:`contact_in_step`).
+CONTACT_JUMP = 0.05
 #: Floor of the noise standard deviations.
 MIN_NOISE = 1e-6
 #: The noise of a contact before any was seen: 5 mm, 0.2 m/s, 5 rad/s per dim.
@@ -386,4 +389,11 @@ def _scripted() -> Any:
         _SCRIPTED.append(torch.jit.script(_contact_step))
     return _SCRIPTED[0]
 
-__all__ = ["BallPaddleStructure"]
+def contact_in_step(dvz: Any) -> Any:
+    """Whether recorded env steps hold a ball--paddle contact, from the change ``dvz (...)`` of
+    the ball's vertical velocity (obs dim 5) over each step: it differs from gravity's change by
+    more than :data:`CONTACT_JUMP`. Works on NumPy arrays and tensors; returns ``(...)`` bools."""
+    return abs(dvz + GRAVITY * FRAME_SKIP * PHYSICS_STEP) > CONTACT_JUMP
+
+
+__all__ = ["CONTACT_JUMP", "BallPaddleStructure", "contact_in_step"]

@@ -23,17 +23,19 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+if TYPE_CHECKING:
+    from mbrl_agents.models.evaluation import MeanStep
+
 #: Observation slices reported, with their unit scale (m -> mm for positions).
 GROUPS = {"ball_pos_mm": (slice(0, 3), 1e3), "ball_vel": (slice(3, 6), 1.0),
           "paddle_pos_mm": (slice(9, 12), 1e3), "paddle_vel": (slice(12, 15), 1.0)}
-DT, GRAVITY, CONTACT_JUMP = 0.02, 9.81, 0.05
 
 
 def episodes(agent: Any, env_id: str, env_kwargs: dict[str, Any], n: int, seed: int) -> list[dict[str, Any]]:
@@ -60,11 +62,13 @@ def episodes(agent: Any, env_id: str, env_kwargs: dict[str, Any], n: int, seed: 
 
 
 def contact_steps(obs: np.ndarray) -> np.ndarray:
-    """``(T,)`` bools: the ball's vertical velocity jumps beyond gravity's change in step ``t``."""
-    return np.abs(np.diff(obs[:, 5]) + GRAVITY * DT) > CONTACT_JUMP
+    """``(T,)`` bools: step ``t`` of ``obs (T+1, 21)`` holds a contact (:func:`contact_in_step`)."""
+    from envs.ball_paddle_model import contact_in_step
+
+    return np.asarray(contact_in_step(np.diff(obs[:, 5])))
 
 
-def error_rows(step: Any, runs: list[dict[str, Any]], horizons: list[int]) -> list[dict[str, Any]]:
+def error_rows(step: MeanStep, runs: list[dict[str, Any]], horizons: list[int]) -> list[dict[str, Any]]:
     """RMSE per :data:`GROUPS` at each horizon, over windows with and without a contact."""
     import torch
 

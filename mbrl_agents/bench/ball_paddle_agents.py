@@ -78,6 +78,7 @@ def juggling_transitions(n: int, seed: int, mode: str = "opspace_acc") -> Any:
 def _accuracy(opts: Opts, settings: dict[str, Any]) -> list[Row]:
     import torch
 
+    from envs.ball_paddle_model import contact_in_step
     from mbrl_agents.agents.forward_models import ensemble_config, ensemble_model
     from mbrl_agents.models.data import Transitions
 
@@ -89,7 +90,7 @@ def _accuracy(opts: Opts, settings: dict[str, Any]) -> list[Row]:
     delta = data.next_obs - data.obs
     spread = delta.std(0).clamp_min(1e-9)
     x, u, x1 = data.obs[te], data.act[te], data.next_obs[te]
-    contact = (delta[te, 5] + 9.81 * 0.02).abs() > 0.05
+    contact = contact_in_step(delta[te, 5])
     ens = {**settings["ensemble"], "epochs": 5 if opts.quick else settings["ensemble"].get("epochs", 200)}
     rows: list[Row] = []
     variants = [(None, ens), ("ball_paddle", ens)]

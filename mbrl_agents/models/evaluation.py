@@ -48,21 +48,19 @@ def open_loop_errors(step: MeanStep, obs: Tensor, act: Tensor, horizons: Sequenc
     wanted, kmax = {int(k) for k in horizons}, max(int(k) for k in horizons)
     out: dict[int, Tensor] = {}
     with torch.no_grad():
-        # every start 0..T-1 in one batch; row i is held once its window runs past the episode
-        x = obs[:T].clone()
-        idx = torch.arange(T, device=obs.device)
+        # every start in one batch; at step j only the starts whose window is still inside the
+        # episode (i <= T - j) go on, with their j-th actions act[i + j - 1]
+        x = obs[:T]
         for j in range(1, kmax + 1):
-            live = idx + j <= T  # rows whose j-th action exists
-            u = act[torch.clamp(idx + j - 1, max=T - 1)]
-            nxt = step(x, u)
-            if not bool(torch.isfinite(nxt[live]).all()):
-                row = int(idx[live][~torch.isfinite(nxt[live]).all(-1)][0])
+            n_win = T - j + 1
+            x = step(x[:n_win], act[j - 1:j - 1 + n_win])
+            finite = torch.isfinite(x).all(-1)
+            if not bool(finite.all()):
+                row = int((~finite).nonzero()[0, 0])
                 raise ValueError(f"the model's prediction is not finite at open-loop step {j} "
                                  f"from start {row}")
-            x = torch.where(live[:, None], nxt, x)
             if j in wanted:
-                n_win = T - j + 1
-                out[j] = x[:n_win] - obs[j:j + n_win]
+                out[j] = x - obs[j:j + n_win]
     return out
 
 
