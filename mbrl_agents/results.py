@@ -19,8 +19,9 @@ import numpy as np
 REPORT_FILES = frozenset({"normalisation.json", "sweep.json", "stats.json"})
 #: Prefixes of other scripts' reference files kept next to the summaries
 #: (``scripts/oracle_same_starts.py``, ``scripts/ball_paddle_demo.py``, ``scripts/ball_paddle_gif.py``,
-#: ``scripts/ball_paddle_model_error.py``, ``scripts/exact_mpc.py``).
-REFERENCE_PREFIXES = ("oracle_same_starts_", "scripted_", "learned_vs_scripted", "model_error")
+#: ``scripts/ball_paddle_model_error.py``, ``scripts/ilqr_plan_quality.py``, ``scripts/exact_mpc.py``).
+REFERENCE_PREFIXES = ("oracle_same_starts_", "scripted_", "learned_vs_scripted", "model_error",
+                      "plan_quality")
 #: ... and suffixes (``scripts/exact_mpc.py``'s ``<task>_exact_mpc.json``, one per task).
 REFERENCE_SUFFIXES = ("_exact_mpc.json",)
 

@@ -197,3 +197,16 @@ def test_real_time_iteration_controls_like_the_full_re_simulation_on_the_exact_m
     assert rti == pytest.approx(full, rel=5e-3)
     assert max(abs(x - y) for x, y in zip(a_full, a_rti, strict=True)) < 0.5
     assert calls["rti"] < 0.6 * calls["full"]
+
+
+def test_plans_that_can_terminate_start_regularised() -> None:
+    # after the alive flag drops, the plan's actions change nothing: Q_uu is singular there, and a
+    # plain Newton step (mu 0) would be rejected at every solve's first iteration
+    from mbrl_agents.control import ILQRConfig
+
+    ball: Any = ILQR("mbrl/BallPaddle-v0", seed=0, horizon=5).policy
+    assert ball.has_termination and ball.config.mu_init == ILQRConfig.mu_min > 0
+    swing: Any = ILQR(ENV, seed=0, horizon=5).policy
+    assert not swing.has_termination and swing.config.mu_init == 0.0
+    own: Any = ILQR("mbrl/BallPaddle-v0", seed=0, horizon=5, ilqr_config={"mu_init": 0.0}).policy
+    assert own.config.mu_init == 0.0

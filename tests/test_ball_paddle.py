@@ -357,3 +357,10 @@ def test_batched_reward_matches_env(reward_type: str) -> None:
     r.sum().backward()
     assert o.grad is not None and torch.isfinite(o.grad).all()
     assert terminated(torch.full((5, 21), float("nan"))).all()
+    # one non-finite entry anywhere makes a row terminal, in torch and NumPy alike
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        x = obs[:1].detach().repeat(21, 1)  # 21 copies of a non-terminal start
+        assert not terminated(x).any()
+        x[torch.arange(21), torch.arange(21)] = bad  # row i: entry i non-finite
+        assert terminated(x).all()
+        assert np.array_equal(terminated(x.numpy()), terminated(x).numpy())

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -235,3 +237,111 @@ def test_bad_config() -> None:
         ILQRConfig(max_iterations=0)
     with pytest.raises(ValueError, match="alphas"):
         ILQRConfig(alphas=(2.0,))
+
+
+def _bump_problem():
+    """A 2-D integrator with a Gaussian-bump cost: concave away from its peak, where x0 starts."""
+
+    def dyn(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return x + u
+
+    def cost(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return -torch.exp(-((x - 1.0) ** 2).sum(-1) / 0.5) + 0.01 * (u * u).sum(-1)
+
+    def final(x: torch.Tensor) -> torch.Tensor:
+        return -2.0 * torch.exp(-((x - 1.2) ** 2).sum(-1) / 0.3)
+
+    return dyn, cost, final, torch.tensor([0.0, 0.3], dtype=F64), torch.zeros(6, 2, dtype=F64)
+
+
+def test_convexify_on_a_concave_cost_against_lbfgs() -> None:
+    dyn, cost, final, x0, U0 = _bump_problem()
+    box = {"u_min": -0.5, "u_max": 0.5}
+    for fin in (None, final):
+        J0 = float(trajectory_cost(cost, rollout(dyn, x0, U0), U0, fin))
+        # the exact Hessian makes Q_uu indefinite: the first iterations are all rejected
+        exact = ilqr(dyn, cost, x0, U0, ILQRConfig(max_iterations=3, **box), final_cost=fin)
+        assert float(exact.cost) == J0
+        # its PSD part keeps every backward pass valid: the first iteration already improves ...
+        one = ilqr(dyn, cost, x0, U0, ILQRConfig(max_iterations=1, convexify=True, **box), final_cost=fin)
+        assert float(one.cost) < J0 - 1.0
+        # ... and the solve converges to the optimum L-BFGS-B finds on the same problem
+        res = ilqr(dyn, cost, x0, U0, ILQRConfig(max_iterations=50, convexify=True, **box), final_cost=fin)
+        assert bool(res.converged)
+        _assert_lbfgs_optimum(dyn, cost, fin, x0, float(res.cost))
+
+
+def _assert_lbfgs_optimum(dyn: Any, cost: Any, fin: Any, x0: torch.Tensor, value: float) -> None:
+    """``value`` is the optimum L-BFGS-B finds for the 6-step, 2-D-action problem from ``x0``."""
+
+    def f(u: np.ndarray) -> tuple[float, np.ndarray]:
+        U = torch.tensor(u.reshape(6, 2), dtype=F64, requires_grad=True)
+        J = trajectory_cost(cost, rollout(dyn, x0, U), U, fin)
+        (g,) = torch.autograd.grad(J, U)
+        return float(J.detach()), g.reshape(-1).numpy()
+
+    ref = scipy.optimize.minimize(f, np.zeros(12), jac=True, method="L-BFGS-B", bounds=[(-0.5, 0.5)] * 12,
+                                  options={"ftol": 1e-15, "gtol": 1e-12})
+    assert value == pytest.approx(float(ref.fun), rel=1e-8)
+
+
+def test_convexify_leaves_convex_problems_exact() -> None:
+    A, B, c, Q, R, dyn, cost = _lq()
+    x0 = torch.tensor([0.7, -0.2, -0.9, 0.4], dtype=F64)
+    U0 = torch.zeros(25, 2, dtype=F64)
+    plain = ilqr(dyn, cost, x0, U0, ILQRConfig(max_iterations=1))
+    convex = ilqr(dyn, cost, x0, U0, ILQRConfig(max_iterations=1, convexify=True))
+    torch.testing.assert_close(convex.U, plain.U, rtol=1e-9, atol=1e-11)
+    torch.testing.assert_close(convex.K, plain.K, rtol=1e-9, atol=1e-11)
+
+
+def test_psd_part_against_numpy() -> None:
+    from mbrl_agents.control.ilqr import _psd_part
+
+    gen = torch.Generator().manual_seed(4)
+    M = torch.randn(7, 5, 5, generator=gen, dtype=F64)
+    H = M + M.transpose(-1, -2)
+    P = _psd_part(H)
+    w, V = np.linalg.eigh(H.numpy())
+    torch.testing.assert_close(P, torch.from_numpy((V * np.maximum(w, 0)[:, None, :]) @ V.transpose(0, 2, 1)))
+    assert float(torch.linalg.eigvalsh(P).min()) > -1e-12
+    assert bool((torch.linalg.eigvalsh(H).min(-1).values < 0).all())  # every test matrix was indefinite
+    S = M @ M.transpose(-1, -2)  # already PSD: unchanged
+    torch.testing.assert_close(_psd_part(S), S)
+
+
+def test_box_qp_on_singular_matrices_does_not_raise() -> None:
+    # rank-1 Q_uu (a plan's tail where the actions change nothing but one direction), zero gradient:
+    # Cholesky may pass on rounding noise, but solving with it would raise (or return noise)
+    v = torch.tensor([0.6, -0.8, 0.0], dtype=F64)
+    H = (1e-2 * v[:, None] * v[None, :]).expand(4, 3, 3).clone()
+    H[1] += torch.diag(torch.tensor([1e-19, 0.0, 2e-19], dtype=F64))
+    g = torch.zeros(4, 3, dtype=F64)
+    lo, hi = -torch.ones(4, 3, dtype=F64), torch.ones(4, 3, dtype=F64)
+    x, free, ok = box_qp(H, g, lo, hi)
+    assert not bool(ok.any()) and bool(torch.isfinite(x).all())
+    x, free, ok = box_qp(H + 1e-6 * torch.eye(3, dtype=F64), g, lo, hi)  # mu_min's regularisation
+    assert bool(ok.all()) and float(x.abs().max()) == 0.0
+
+
+def test_real_time_iteration_after_a_failed_backward_pass(monkeypatch: pytest.MonkeyPatch) -> None:
+    # gains that overflowed (a bad model or an indefinite cost) must not become the reference: it
+    # is then U0 re-simulated from x0, and the solve goes on instead of raising
+    import importlib
+
+    module = importlib.import_module("mbrl_agents.control.ilqr")
+    real = module._backward
+
+    def overflowed(*args, **kwargs):  # type: ignore[no-untyped-def]
+        bw = real(*args, **kwargs)
+        return replace(bw, K=torch.full_like(bw.K, math.inf), ok=torch.zeros_like(bw.ok))
+
+    monkeypatch.setattr(module, "_backward", overflowed)
+    cost, final, x0, T = _swing_up_problem(T=20)
+    U0 = torch.full((T, 1), 1.0, dtype=F64)
+    stale = rollout(pendulum_dynamics, x0, U0) + 0.3
+    res = ilqr(pendulum_dynamics, cost, x0, U0, ILQRConfig(u_min=-3.0, u_max=3.0, max_iterations=2),
+               final_cost=final, X0=stale)
+    torch.testing.assert_close(res.U, U0)
+    torch.testing.assert_close(res.X, rollout(pendulum_dynamics, x0, U0))
+    assert math.isfinite(float(res.cost))

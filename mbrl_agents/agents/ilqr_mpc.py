@@ -116,8 +116,13 @@ class ILQRPolicy(MPCPolicy):
         self.ilqr_overrides = dict(ilqr_config or {})
         super().__init__(*args, **kwargs)
         self.dtype = torch.float64
+        # A plan that terminates has a tail in which the actions change nothing (its cost is 0
+        # after the alive flag drops): Q_uu is singular there, so a plain Newton first iteration
+        # (mu 0) is rejected at every solve; start from the smallest regularisation instead.
+        mu_init = ILQRConfig.mu_min if self.has_termination else ILQRConfig.mu_init
         values = {"u_min": self.u_low.to(self.device), "u_max": self.u_high.to(self.device),
-                  "max_iterations": 5, "final_gains": self.replan_every > 1, **self.ilqr_overrides}
+                  "max_iterations": 5, "final_gains": self.replan_every > 1, "mu_init": mu_init,
+                  **self.ilqr_overrides}
         self.config = build_config(ILQRConfig, values, "iLQR")
         self.start_config = replace(self.config, max_iterations=int(multi_start_iterations))
         self.mpc_config = MPCConfig(self.horizon, self.replan_every, warm_states=bool(real_time))

@@ -79,6 +79,14 @@ class ILQRConfig:
     """Projected-Newton iterations of the box QP (two or more action dims)."""
     final_gains: bool = True
     """Recompute K, k at the returned trajectory (else they belong to the last linearisation)."""
+    convexify: bool = False
+    """Project each step's cost Hessian in ``z = (x, u)`` and the final cost's onto the positive
+    semi-definite cone (eigenvalues clipped at 0) before the backward pass. With Gauss-Newton
+    dynamics ``V_xx`` then stays PSD and ``Q_uu >= l_uu``, so a cost that is concave somewhere
+    (a Gaussian-bump reward, ``-w exp(-r^2)`` beyond ``|r| > 1/sqrt(2)``) can no longer drive
+    ``Q_uu`` indefinite or to the edge of singularity, where the gains blow up backwards in time
+    and every iteration's step is rejected; the price is Newton's curvature where the cost is
+    concave."""
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
@@ -113,15 +121,30 @@ def _clip(U: Tensor, lo: Tensor | None, hi: Tensor | None) -> Tensor:
     return torch.clamp(U, min=lo, max=hi)
 
 
+def _psd_part(H: Tensor) -> Tensor:
+    """The nearest positive semi-definite matrices (Frobenius norm) to symmetric ``H (..., d, d)``:
+    the eigen-decomposition with negative eigenvalues set to 0."""
+    H = 0.5 * (H + H.transpose(-1, -2))
+    w, V = torch.linalg.eigh(H)
+    return (V * w.clamp_min(0.0)[..., None, :]) @ V.transpose(-1, -2)
+
+
+#: A matrix counts as positive definite when its smallest eigenvalue (or squared Cholesky pivot)
+#: exceeds this share of its largest diagonal entry: nearer to singular, solving with it is noise
+#: (or raises), and the gains it gives blow up.
+PD_RTOL = 1e-12
+
+
 def _positive_definite(H: np.ndarray) -> np.ndarray:
     """Whether each matrix of ``H (..., m, m)`` is (numerically) positive definite: ``(...)`` bool."""
     finite = np.isfinite(H).all(axis=(-1, -2))
     H = np.where(finite[..., None, None], H, np.eye(H.shape[-1], dtype=H.dtype))
+    floor = PD_RTOL * np.abs(np.diagonal(H, axis1=-2, axis2=-1)).max(-1)
     try:
-        np.linalg.cholesky(H)
-        return finite
+        pivots = np.diagonal(np.linalg.cholesky(H), axis1=-2, axis2=-1)
+        return finite & ((pivots * pivots).min(-1) > floor)
     except np.linalg.LinAlgError:
-        return finite & (np.linalg.eigvalsh(H)[..., 0] > 0)
+        return finite & (np.linalg.eigvalsh(H)[..., 0] > floor)
 
 
 def _solve_pd(H: np.ndarray, ok: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -246,12 +269,16 @@ def _backward(
     batch = tuple(U.shape[:-2])
     if final_cost is not None:
         Vx_t, Vxx_t = quadratize_final(final_cost, X[..., -1, :], config.derivatives)
+        if config.convexify:
+            Vxx_t = _psd_part(Vxx_t)
         Vx, Vxx = _np(Vx_t), _np(Vxx_t)
     else:
         Vx = np.zeros((*batch, n), dtype=_np(X).dtype)
         Vxx = np.zeros((*batch, n, n), dtype=Vx.dtype)
     top = torch.cat((quad.l_xx, quad.l_ux.transpose(-1, -2)), dim=-1)
     l_zz_t = torch.cat((top, torch.cat((quad.l_ux, quad.l_uu), dim=-1)), dim=-2)  # (..., T, n+m, n+m)
+    if config.convexify:
+        l_zz_t = _psd_part(l_zz_t)
     # time first, so that each step reads a contiguous block
     F = np.ascontiguousarray(np.moveaxis(_np(torch.cat((lin.A, lin.B), dim=-1)), -3, 0))  # (T, ..., n, n+m)
     FT = np.ascontiguousarray(np.swapaxes(F, -1, -2))
@@ -464,8 +491,13 @@ def _reference_rollout(
         The reference ``X (..., T+1, n)``, ``U (..., T, m)`` (the nominal's feedback law rolled
         out from ``x0``), its validated cost ``J (...)``, and the ``A`` step sizes' rollouts.
     """
+    # a failed backward pass (Q_uu not positive definite, gains overflowed) has no feedback law to
+    # roll out: those problems' reference is the plain re-simulation of U0 (zero gains)
+    usable = bw.ok & torch.isfinite(bw.K).flatten(-3).all(-1) & torch.isfinite(bw.k).flatten(-2).all(-1)
+    K = torch.where(usable[..., None, None, None], bw.K, torch.zeros_like(bw.K))
+    k = torch.where(usable[..., None, None], bw.k, torch.zeros_like(bw.k))
     with torch.no_grad():
-        Xa, Ua, Ja = _forward(dynamics, cost, final_cost, x0.detach(), X, U, bw.K, bw.k,
+        Xa, Ua, Ja = _forward(dynamics, cost, final_cost, x0.detach(), X, U, K, k,
                               torch.cat((alphas, alphas.new_zeros(1))), lo, hi)
     J = _checked_cost(None, None, Xa[-1], Ua[-1], x0.shape[-1], x0.shape[:-1], Ja[-1])
     return Xa[-1], Ua[-1], J, _Rollouts(Xa[:-1], Ua[:-1], Ja[:-1])

@@ -4,8 +4,8 @@
 # runs already in results/ball_paddle are skipped (finished) or resumed (checkpointed):
 #   python scripts/compare.py run --config results/ball_paddle/sweep.yml --out results/ball_paddle --jobs 2
 # then `python scripts/compare.py report results/ball_paddle` (the variant table).
-# The sparse reward (issue 15: "for the best agent") is PETS' alone, MBPO runs every action mode.
-algos: [pets, mbpo, sac]
+# The sparse reward (issue 15: "for the best agent") is PETS' alone; iLQR and MBPO run every action mode.
+algos: [pets, ilqr, mbpo, sac]
 envs:
   - mbrl/BallPaddle-v0@action_mode=joint_acc
   - mbrl/BallPaddle-v0@action_mode=opspace_acc
@@ -21,5 +21,6 @@ budgets:
 eval_freq: 1000
 eval_episodes: 3
 skip:
+  ilqr: ["mbrl/BallPaddle-v0@action_mode=joint_acc,reward_type=sparse"]
   mbpo: ["mbrl/BallPaddle-v0@action_mode=joint_acc,reward_type=sparse"]
   sac: ["mbrl/BallPaddle-v0@action_mode=joint_acc,reward_type=sparse"]
