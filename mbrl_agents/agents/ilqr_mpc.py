@@ -226,7 +226,9 @@ class ILQR(ModelBasedAlgorithm):
             :data:`~mbrl_agents.agents.forward_models.DEFAULT_ENSEMBLE`.
         gp: :class:`~mbrl_agents.models.gp.GPConfig` settings for ``model="gp"``.
         structure: known physics for part of the state (e.g. ``"ball_paddle"``), with the ensemble.
-        ilqr_config: further :class:`~mbrl_agents.control.ILQRConfig` settings.
+        ilqr_config: further :class:`~mbrl_agents.control.ILQRConfig` settings (e.g.
+            ``convexify`` for costs that are concave somewhere; ``mu_init`` defaults to ``mu_min``
+            on envs that can terminate, else 0).
         learning_starts: uniform-random steps before the first fit.
         refit_every: refit the model every this many env steps.
         reward: learned-reward settings for envs without a known reward.
