@@ -199,17 +199,24 @@ def test_box_constrained_multi_input_against_lbfgs() -> None:
     x0 = torch.tensor([1.0, 1.0, -1.0, 1.0], dtype=F64)
     res = ilqr(dyn, cost, x0, torch.zeros(T, 2, dtype=F64), ILQRConfig(u_min=-0.5, u_max=0.5))
     assert float(res.U.abs().max()) <= 0.5 + 1e-12
+    # a convex problem: both must find the same global optimum
+    assert float(res.cost) == pytest.approx(_lbfgs_optimum(dyn, cost, None, x0, T, 2, 0.5), rel=1e-6)
+    assert bool(res.converged)
+
+
+def _lbfgs_optimum(dyn: Any, cost: Any, final: Any, x0: torch.Tensor, T: int, m: int, bound: float,
+                   options: dict[str, float] | None = None) -> float:
+    """The cost scipy's L-BFGS-B reaches over ``T x m`` actions in ``[-bound, bound]`` from zeros."""
 
     def f(u: np.ndarray) -> tuple[float, np.ndarray]:
-        U = torch.tensor(u.reshape(T, 2), dtype=F64, requires_grad=True)
-        J = trajectory_cost(cost, rollout(dyn, x0, U), U)
+        U = torch.tensor(u.reshape(T, m), dtype=F64, requires_grad=True)
+        J = trajectory_cost(cost, rollout(dyn, x0, U), U, final)
         (g,) = torch.autograd.grad(J, U)
         return float(J.detach()), g.reshape(-1).numpy()
 
-    r = scipy.optimize.minimize(f, np.zeros(2 * T), jac=True, method="L-BFGS-B", bounds=[(-0.5, 0.5)] * 2 * T)
-    # a convex problem: both must find the same global optimum
-    assert float(res.cost) == pytest.approx(float(r.fun), rel=1e-6)
-    assert bool(res.converged)
+    r = scipy.optimize.minimize(f, np.zeros(T * m), jac=True, method="L-BFGS-B",
+                                bounds=[(-bound, bound)] * T * m, options=options)
+    return float(r.fun)
 
 
 @pytest.mark.parametrize(
@@ -268,21 +275,8 @@ def test_convexify_on_a_concave_cost_against_lbfgs() -> None:
         # ... and the solve converges to the optimum L-BFGS-B finds on the same problem
         res = ilqr(dyn, cost, x0, U0, ILQRConfig(max_iterations=50, convexify=True, **box), final_cost=fin)
         assert bool(res.converged)
-        _assert_lbfgs_optimum(dyn, cost, fin, x0, float(res.cost))
-
-
-def _assert_lbfgs_optimum(dyn: Any, cost: Any, fin: Any, x0: torch.Tensor, value: float) -> None:
-    """``value`` is the optimum L-BFGS-B finds for the 6-step, 2-D-action problem from ``x0``."""
-
-    def f(u: np.ndarray) -> tuple[float, np.ndarray]:
-        U = torch.tensor(u.reshape(6, 2), dtype=F64, requires_grad=True)
-        J = trajectory_cost(cost, rollout(dyn, x0, U), U, fin)
-        (g,) = torch.autograd.grad(J, U)
-        return float(J.detach()), g.reshape(-1).numpy()
-
-    ref = scipy.optimize.minimize(f, np.zeros(12), jac=True, method="L-BFGS-B", bounds=[(-0.5, 0.5)] * 12,
-                                  options={"ftol": 1e-15, "gtol": 1e-12})
-    assert value == pytest.approx(float(ref.fun), rel=1e-8)
+        ref = _lbfgs_optimum(dyn, cost, fin, x0, 6, 2, 0.5, options={"ftol": 1e-15, "gtol": 1e-12})
+        assert float(res.cost) == pytest.approx(ref, rel=1e-8)
 
 
 def test_convexify_leaves_convex_problems_exact() -> None:
