@@ -314,18 +314,22 @@ class _MetricsEvalCallback(EvalCallback):
         due = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
         if due:
             self._episode_info.reset()
+        t0 = time.perf_counter()
         go_on = super()._on_step()
         if due:
-            self.evaluations_metrics.append(self._episode_info.record())
+            self.evaluations_metrics.append({**self._episode_info.record(),
+                                             "wall_s": round(time.perf_counter() - t0, 3)})
         return go_on
 
 
 def _evaluate(model: Any, env: VecEnv, episodes: int) -> dict[str, Any]:
-    """One evaluation: ``{"return_mean", "return_std", "length_mean", **episode counts}``."""
+    """One evaluation: ``{"return_mean", "return_std", "length_mean", **episode counts, "wall_s"}``."""
     collect = _EpisodeInfo(episode_metric_keys(env))
+    t0 = time.perf_counter()
     rewards, lengths = evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True,
                                        return_episode_rewards=True, callback=collect)
-    return {**_eval_record(rewards, lengths), **collect.record()}  # type: ignore[arg-type]
+    return {**_eval_record(rewards, lengths), **collect.record(),  # type: ignore[arg-type]
+            "wall_s": round(time.perf_counter() - t0, 3)}
 
 
 def _eval_record(rewards: Sequence[float], lengths: Sequence[int]) -> dict[str, Any]:
@@ -343,7 +347,9 @@ def train(config: TrainConfig) -> dict[str, Any]:
         per-episode ``info`` counts in ``metadata["episode_metrics"]`` (BallPaddle: ``bounces``)
         adds ``eval[]["<key>"]`` (per episode), ``eval[]["<key>_mean"]`` and
         ``"final_<key>_mean"``, and ``eval/<key>`` to TensorBoard. ``wall_time_s`` of a resumed
-        run counts its time up to the checkpoint it resumed from as well (kept in the checkpoint).
+        run counts its time up to the checkpoint it resumed from as well (kept in the checkpoint);
+        each evaluation record's ``wall_s`` is the time it took, and ``eval_wall_time_s`` their sum
+        (what of ``wall_time_s`` went to evaluating rather than training).
 
     Raises:
         ConfigError: for an unknown algo or env id or a bad hyper-parameter.
@@ -424,6 +430,8 @@ def train(config: TrainConfig) -> dict[str, Any]:
         "seed": config.seed,
         "total_timesteps": int(run.total_timesteps),
         "wall_time_s": round(before + time.perf_counter() - start, 3),
+        # the evaluations' share of it (a record from a checkpoint written before it was kept has none)
+        "eval_wall_time_s": round(sum(float(r.get("wall_s", 0.0)) for r in records), 3),
         "eval": records,
         "final_return_mean": records[-1]["return_mean"],
         "final_return_std": records[-1]["return_std"],

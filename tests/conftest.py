@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -22,3 +23,11 @@ def assert_scalar_tags(log_dir: Path, keys: Iterable[str]) -> None:
     missing = [k for k in keys if k not in tags]
     if missing:
         pytest.fail(f"{missing} missing from {sorted(tags)}")
+
+
+def without_wall_times(summary: dict[str, Any]) -> dict[str, Any]:
+    """A run summary without its wall-clock fields (``wall_time_s``, ``eval_wall_time_s`` and each
+    evaluation's ``wall_s``): what two runs of the same seed must agree on."""
+    out = {k: v for k, v in summary.items() if k not in ("wall_time_s", "eval_wall_time_s")}
+    out["eval"] = [{k: v for k, v in record.items() if k != "wall_s"} for record in summary["eval"]]
+    return out

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import without_wall_times
 
 from mbrl_agents.training import TrainConfig
 
@@ -78,7 +79,7 @@ def kill_after_first_checkpoint_and_resume(name: str, out: Path) -> None:
     a, b = (json.loads((out / f).read_text()) for f in ("a.json", "b.json"))
     # the resumed run's wall time counts the time before the interruption too (up to the checkpoint)
     assert before < b["wall_time_s"] < before + resumed_s
-    a.pop("wall_time_s"), b.pop("wall_time_s")
+    a, b = without_wall_times(a), without_wall_times(b)
     for search in (*a.get("pilco_searches", ()), *b.get("pilco_searches", ())):
         search.pop("optimisation_s")  # wall-clock, like wall_time_s
     assert a == b  # every evaluation identical: the resumed run is the uninterrupted one

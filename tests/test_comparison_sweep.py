@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+from conftest import without_wall_times
 
 from mbrl_agents.comparison.sweep import (
     RunSpec,
@@ -141,8 +142,7 @@ def test_the_ray_backend_gives_the_local_backend_s_summaries(tmp_path: Path) -> 
     for run in cfg.runs():
         a = json.loads(run.summary_path(local).read_text())
         b = json.loads(run.summary_path(ray_out).read_text())
-        a.pop("wall_time_s"), b.pop("wall_time_s")
-        assert a == b
+        assert without_wall_times(a) == without_wall_times(b)
 
 
 def test_a_run_that_another_live_sweep_process_holds_is_skipped_and_a_stale_lock_taken_over(

@@ -14,14 +14,15 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import yaml
+from conftest import without_wall_times
 
 from mbrl_agents.algos import ALGOS, HyperparameterError, get_algo, parse_overrides, resolve_hyperparams
 from mbrl_agents.training import TrainConfig, main, train
 
 ROOT = Path(__file__).resolve().parent.parent
 TRAIN = ROOT / "scripts" / "train.py"
-SUMMARY_KEYS = {"algo", "env", "seed", "total_timesteps", "wall_time_s", "eval", "final_return_mean",
-                "final_return_std"}
+SUMMARY_KEYS = {"algo", "env", "seed", "total_timesteps", "wall_time_s", "eval_wall_time_s", "eval",
+                "final_return_mean", "final_return_std"}
 SWING_UP = "mbrl/PendulumSwingUp-v0"
 #: A tiny ensemble, fitted in a few epochs: the smoke runs check the plumbing, not the model.
 TINY_ENSEMBLE = "ensemble={members: 2, hidden: [16, 16], epochs: 5}"
@@ -96,10 +97,14 @@ def test_smoke_run_writes_summary_and_tensorboard(algo: str, tmp_path: Path) -> 
     steps = [e["timesteps"] for e in summary["eval"]]
     assert steps == sorted(steps) and steps[-1] >= budget
     for record in summary["eval"]:
-        assert set(record) == {"timesteps", "return_mean", "return_std", "length_mean", "lengths"}
+        assert set(record) == {"timesteps", "return_mean", "return_std", "length_mean", "lengths", "wall_s"}
         assert len(record["lengths"]) == 1 and record["length_mean"] == record["lengths"][0]
+        assert record["wall_s"] > 0
         assert -10_000 < record["return_mean"] <= 0  # both envs: 100-200 steps of a reward <= 0
     assert summary["final_return_mean"] == summary["eval"][-1]["return_mean"]
+    # the evaluations' time is the sum of theirs, a part of the run's
+    assert summary["eval_wall_time_s"] == pytest.approx(sum(e["wall_s"] for e in summary["eval"]), abs=1e-3)
+    assert 0 < summary["eval_wall_time_s"] <= summary["wall_time_s"]
     saved = [p.name for p in tmp_path.glob("model.*")]
     assert "model.zip" in saved or "model.json" in saved, saved  # SB3's zip; act-only agents keep settings
     assert "eval @" in proc.stdout
@@ -138,7 +143,7 @@ def test_same_seed_same_result() -> None:
     cfg = TrainConfig(algo="sac", env="mbrl/PendulumSwingUp-v0", total_timesteps=120, eval_freq=0,
                       eval_episodes=1, tensorboard_log=None, verbose=0,
                       hyperparams={"learning_starts": 60, "batch_size": 16}, seed=5)
-    assert train(cfg)["eval"] == train(cfg)["eval"]
+    assert without_wall_times(train(cfg))["eval"] == without_wall_times(train(cfg))["eval"]
 
 
 def test_bad_config_is_one_line_and_exit_code_2(tmp_path: Path) -> None:
