@@ -90,7 +90,9 @@ class BallPaddleStructure:
         self.noise_contact = UNSEEN_CONTACT_NOISE.clone()
         self.contacts_seen = 0
         self._cache: dict[tuple[Any, ...], tuple[Tensor, Tensor, Tensor]] = {}
-        self._noise: dict[tuple[Any, ...], tuple[Tensor, Tensor]] = {}  # per dtype and device
+        # per dtype and device: the noise std's and the identified (e, tc, kappa) as tensors
+        self._noise: dict[tuple[Any, ...], tuple[Tensor, Tensor]] = {}
+        self._params: dict[tuple[Any, ...], tuple[Tensor, Tensor, Tensor]] = {}
 
     # ------------------------------------------------------------------ the physics
 
@@ -127,11 +129,10 @@ class BallPaddleStructure:
         # all rows in one compiled kernel where torch.compile works (no gradients, no functorch)
         fused = _compiled() if _plain(x) and _plain(paddle_next) else None
         if fused is not None:
-            t, powers, drop = self._grid(x)
+            identified = restitution is None and contact_time is None and slip_removed is None
+            params = self._identified(x) if identified else tuple(self._param(v, x) for v in (e, tc, kappa))
             try:
-                return fused(x, paddle_next, self._param(e, x), self._param(tc, x), self._param(kappa, x),
-                             t, powers, drop, FRAME_SKIP, PHYSICS_STEP, GRAVITY, BALL_RADIUS,
-                             PADDLE_RADIUS, NEAR_GAP, FALL_DEPTH)
+                return fused(x, paddle_next, *params, *self._grid(x), None, None, None)  # type: ignore[no-any-return]
             except Exception as err:  # noqa: BLE001 -- e.g. no C++ compiler: the scripted path instead
                 _compile_failed(err)
         free = _free_flight(x, FRAME_SKIP, PHYSICS_STEP, GRAVITY)
@@ -154,16 +155,56 @@ class BallPaddleStructure:
     def _param(v: Tensor | float, ref: Tensor) -> Tensor:
         return torch.as_tensor(v, dtype=ref.dtype, device=ref.device)
 
+    def _identified(self, ref: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(e, tc, kappa)`` as 0-dim tensors of ``ref``'s dtype and device (kept while they hold)."""
+        values = (self.restitution, self.contact_time, self.slip_removed)
+        key = (ref.dtype, ref.device, *values)  # the values too: fit() changes them between its calls
+        if key not in self._params:
+            self._params.clear()
+            self._params[key] = tuple(self._param(v, ref) for v in values)  # type: ignore[assignment]
+        return self._params[key]
+
+    def _noise_std(self, ref: Tensor) -> tuple[Tensor, Tensor]:
+        """The ball's noise std's ``(9,)`` in flight and at a contact, in ``ref``'s dtype and device."""
+        key = (ref.dtype, ref.device)
+        if key not in self._noise:
+            self._noise[key] = (self.noise_flight.to(ref), self.noise_contact.to(ref))
+        return self._noise[key]
+
     def complete(self, x: Tensor, u: Tensor, learned_next: Tensor) -> tuple[Tensor, Tensor]:
         """The next observation ``(..., 21)`` from the arm's next dims 9-20, and the ball's noise."""
         ball, touch = self.ball_next(x, learned_next[..., 0:6])
-        key = (ball.dtype, ball.device)
-        if key not in self._noise:
-            self._noise[key] = (self.noise_flight.to(ball), self.noise_contact.to(ball))
-        flight, contact = self._noise[key]
+        flight, contact = self._noise_std(ball)
         std = torch.where(touch[..., None], contact, flight)
         return (torch.cat((ball, learned_next), dim=-1),
                 torch.cat((std, torch.zeros_like(learned_next)), dim=-1))
+
+    def sample(self, x: Tensor, u: Tensor, learned_next: Tensor,
+               generator: torch.Generator | None = None) -> Tensor:
+        """One draw of the next observation ``(..., 21)``: :meth:`complete`'s mean plus its noise
+        (the ball's 9 dims only; the learned dims come as given).
+
+        In the planners' case (no gradients) the noise is added inside the compiled ball step,
+        without separate noise and concatenation passes. With :func:`_compiled`'s constants this
+        took a PETS decision on BallPaddle (``joint_acc``, shipped settings) from 132 to 123 ms of
+        CPU time (medians of three alternating runs of 30 decisions each, one thread, three other
+        jobs on the 2 cores; wall time 194 -> 175 ms).
+        """
+        gdev = generator.device if generator is not None else torch.device("cpu")
+        eps = torch.randn((*x.shape[:-1], 9), generator=generator, device=gdev, dtype=x.dtype).to(x.device)
+        paddle_next = learned_next[..., 0:6]
+        fused = _compiled() if _plain(x) and _plain(learned_next) else None
+        if fused is not None:
+            try:
+                ball, _ = fused(x, paddle_next, *self._identified(x), *self._grid(x), eps,
+                                *self._noise_std(x))
+                return torch.cat((ball, learned_next), dim=-1)
+            except Exception as err:  # noqa: BLE001 -- as in ball_next
+                _compile_failed(err)
+        ball, touch = self.ball_next(x, paddle_next)
+        flight, contact = self._noise_std(ball)
+        return torch.cat((torch.addcmul(ball, torch.where(touch[..., None], contact, flight), eps),
+                          learned_next), dim=-1)
 
     # ------------------------------------------------------------------ identification
 
@@ -352,6 +393,20 @@ def _near_step(x: Tensor, paddle_next: Tensor, e: Tensor, tc: Tensor, kappa: Ten
     return torch.where(near[..., None], ball, free), touch & near
 
 
+def _planner_step(x: Tensor, paddle_next: Tensor, e: Tensor, tc: Tensor, kappa: Tensor, t: Tensor,
+                  powers: Tensor, drop: Tensor, eps: Tensor | None, noise_flight: Tensor | None,
+                  noise_contact: Tensor | None) -> tuple[Tensor, Tensor]:
+    """:func:`_near_step` with the env's constants, and with the noise ``std * eps`` added to the
+    ball where ``eps (..., 9)`` is given (``std``: ``noise_contact`` where the ball touched the
+    paddle, else ``noise_flight``). The env's constants are globals here, not arguments, so that
+    the compiled graph holds them as constants (:func:`_compiled`)."""
+    ball, touch = _near_step(x, paddle_next, e, tc, kappa, t, powers, drop, FRAME_SKIP, PHYSICS_STEP, GRAVITY,
+                             BALL_RADIUS, PADDLE_RADIUS, NEAR_GAP, FALL_DEPTH)
+    if eps is not None and noise_flight is not None and noise_contact is not None:
+        ball = ball + torch.where(touch[..., None], noise_contact, noise_flight) * eps
+    return ball, touch
+
+
 #: Set to ``0`` to keep the planners' ball step in TorchScript instead of ``torch.compile``.
 COMPILE_ENV = "MBRL_AGENTS_COMPILE"
 _COMPILED: list[Any] = []  # [fn] once compiled, [None] where compiling is off or failed
@@ -365,13 +420,17 @@ def _plain(x: Tensor) -> bool:
 
 
 def _compiled() -> Any:
-    """:func:`_near_step` under ``torch.compile`` (one fused kernel for its ~170 small ops: on
-    50-500 rows 0.22-0.32 ms a call against TorchScript's 0.64-0.84 ms on as many rows, a
-    PETS decision on BallPaddle-v0 181 -> 164 ms; one thread, two other jobs on the 2 cores), or
-    None where :data:`COMPILE_ENV` is ``0`` or compiling failed."""
+    """:func:`_planner_step` under ``torch.compile`` (one fused kernel for its ~170 small ops), or
+    None where :data:`COMPILE_ENV` is ``0`` or compiling failed.
+
+    With ``torch.compile``'s automatic dynamic shapes (the first batch shape compiled as is, the
+    second one recompiled with symbolic sizes) rather than ``dynamic=True``, which also made every
+    Python float a graph input converted to a tensor on each call: on 500 rows 0.17 ms a call
+    against 0.30 ms with ``dynamic=True`` and TorchScript's 0.64-0.84 ms (CPU time, one thread,
+    three other jobs on the 2 cores)."""
     if not _COMPILED:
         off = os.environ.get(COMPILE_ENV, "1").strip().lower() in ("0", "false", "no", "off")
-        _COMPILED.append(None if off else torch.compile(_near_step, dynamic=True))
+        _COMPILED.append(None if off else torch.compile(_planner_step))
     return _COMPILED[0]
 
 

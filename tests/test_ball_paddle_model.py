@@ -143,6 +143,30 @@ def test_compiled_planner_step_equals_the_scripted_one(dtype: torch.dtype) -> No
     torch.testing.assert_close(ball, ref_ball, rtol=0, atol=1e-12 if dtype == torch.float64 else 1e-5)
 
 
+def test_sample_is_complete_plus_the_ball_noise_on_either_path() -> None:
+    obs, act, nxt, _, _, _ = _juggling()
+    st = BallPaddleStructure()
+    st.noise_flight = torch.full((9,), 0.01, dtype=torch.float64)
+    st.noise_contact = torch.full((9,), 0.5, dtype=torch.float64)
+    st._noise.clear()
+    x = torch.tensor(obs[:600]).reshape(30, 20, 21)
+    u = torch.tensor(act[:600]).reshape(30, 20, 3)
+    learned = torch.tensor(nxt[:600, 9:]).reshape(30, 20, 12)
+    mean, std = st.complete(x, u, learned)
+    assert bool((std[..., 0] == 0.5).any()) and bool((std[..., 0] == 0.01).any())  # contacts and flight
+    draw = st.sample(x, u, learned, torch.Generator().manual_seed(7))
+    eps = torch.randn((30, 20, 9), generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+    assert torch.equal(draw[..., 9:], learned)  # the learned dims as given
+    torch.testing.assert_close(draw[..., :9], mean[..., :9] + std[..., :9] * eps, rtol=0, atol=1e-12)
+    saved = list(bpm._COMPILED)
+    bpm._COMPILED[:] = [None]  # the scripted path draws the same
+    try:
+        ref = st.sample(x, u, learned, torch.Generator().manual_seed(7))
+    finally:
+        bpm._COMPILED[:] = saved
+    torch.testing.assert_close(draw, ref, rtol=0, atol=1e-12)
+
+
 def test_compile_failure_falls_back_with_a_warning(monkeypatch: pytest.MonkeyPatch) -> None:
     obs, _, nxt, _, _, _ = _juggling()
     st = BallPaddleStructure()

@@ -55,6 +55,13 @@ class Structure(Protocol):
         """
         ...
 
+    def sample(self, x: Tensor, u: Tensor, learned_next: Tensor,
+               generator: torch.Generator | None = None) -> Tensor:
+        """One draw ``(..., n)`` of the whole next state: :meth:`complete`'s mean plus its ``std``
+        times standard normal noise drawn from ``generator`` (the planners' hot path: a structure
+        may fuse the two)."""
+        ...
+
     def state_dict(self) -> dict[str, Any]:
         """Identified parameters (tensors and plain data)."""
         ...
@@ -142,22 +149,16 @@ class StructuredModel:
         """The mean ``(..., n)`` of :meth:`predict`."""
         return self.structure.complete(x, u, self.ensemble.predict_mean(self._sub(x), u))[0]
 
-    def _noisy(self, x: Tensor, u: Tensor, learned_next: Tensor, generator: torch.Generator | None) -> Tensor:
-        mean, std = self.structure.complete(x, u, learned_next)
-        gdev = generator.device if generator is not None else torch.device("cpu")
-        eps = torch.randn(mean.shape, generator=generator, device=gdev, dtype=mean.dtype).to(mean.device)
-        return torch.addcmul(mean, std, eps)
-
     def sample(self, x: Tensor, u: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """One draw ``(..., n)``: the ensemble's draw of the learned dims, completed with noise."""
-        return self._noisy(x, u, self.ensemble.sample(self._sub(x), u, generator), generator)
+        return self.structure.sample(x, u, self.ensemble.sample(self._sub(x), u, generator), generator)
 
     def sample_particles(self, x: Tensor, u: Tensor, generator: torch.Generator | None = None,
                          noise: bool = True) -> Tensor:
         """TS-infinity particles ``(..., K, n)`` (see :meth:`GaussianEnsemble.sample_particles`)."""
         learned_next = self.ensemble.sample_particles(self._sub(x), u, generator, noise)
         if noise:
-            return self._noisy(x, u, learned_next, generator)
+            return self.structure.sample(x, u, learned_next, generator)
         return self.structure.complete(x, u, learned_next)[0]
 
     def state_dict(self) -> dict[str, Any]:
