@@ -42,6 +42,10 @@ mbrl/PendulumSwingUp-v0:
   task: {cost_width: 1.0}
   gp: {max_points: 200, inducing_points: 100}
 Pendulum-v1:
+  # Measured (results/pilco/README.md, History): does not learn, -1,445 to -1,457 at 600 steps in
+  # 3/3 seeds (threshold -200). Its start angle is uniform on the whole circle, which no Gaussian
+  # p(x0) represents; wider starts and longer horizons did not help (2 probes). Kept as the
+  # measured baseline of PILCO there, not as a working setting.
   horizon: 30
   controller: rbf
   n_basis: 30
