@@ -31,6 +31,22 @@ def test_expands_algos_envs_seeds_with_per_pair_budgets() -> None:
     assert RunSpec("pets", "mbrl/PendulumSwingUp-v0", 3, 1, 0, 1).name == "pets_mbrl-PendulumSwingUp-v0_s3"
 
 
+def test_extra_seeds_add_runs_for_their_algo_only() -> None:
+    cfg = SweepConfig(algos=("ppo", "pets"), envs=("Pendulum-v1", "mbrl/PendulumSwingUp-v0"), seeds=(0, 1),
+                      total_timesteps=5, extra_seeds={"ppo": [3, 1, 4, 3]},
+                      skip={"ppo": ["mbrl/PendulumSwingUp-v0"]})
+    assert [(r.algo, r.env, r.seed) for r in cfg.runs()] == [
+        ("ppo", "Pendulum-v1", 0), ("ppo", "Pendulum-v1", 1), ("ppo", "Pendulum-v1", 3),
+        ("ppo", "Pendulum-v1", 4),
+        ("pets", "Pendulum-v1", 0), ("pets", "Pendulum-v1", 1),
+        ("pets", "mbrl/PendulumSwingUp-v0", 0), ("pets", "mbrl/PendulumSwingUp-v0", 1)]
+    assert SweepConfig.from_mapping(cfg.to_plain()).runs() == cfg.runs()
+    with pytest.raises(SweepError, match="extra_seeds names algo 'td3'"):
+        SweepConfig(algos=("sac",), envs=("Pendulum-v1",), extra_seeds={"td3": [3]})
+    with pytest.raises(SweepError, match=r"extra_seeds\['sac'\] must be a list of integer seeds"):
+        SweepConfig(algos=("sac",), envs=("Pendulum-v1",), extra_seeds={"sac": 3})
+
+
 def test_evaluation_settings_per_pair_and_skipped_pairs() -> None:
     cfg = SweepConfig(algos=("sac", "pets"), envs=("Pendulum-v1", "mbrl/PendulumSwingUp-v0"), seeds=(0,),
                       total_timesteps=600, eval_freq=500, eval_episodes=5,

@@ -230,8 +230,14 @@ def test_the_gp_noise_is_kept_above_the_snr_cap() -> None:
     assert float(snr.max()) < 600.0
 
 
+def test_pendulum_v1_searches_from_hanging_down() -> None:
+    """Pendulum-v1 starts anywhere on the circle; its task's p(x0) is PILCO's classic start."""
+    task = PILCO("Pendulum-v1", seed=0, **TINY).policy.task
+    assert task.start_mean == (math.pi, 0.0) and task.start_std == (0.1, 0.1)
+
+
 def test_start_distribution_from_the_data_when_the_task_has_none() -> None:
-    agent = PILCO("Pendulum-v1", seed=0, **TINY)
+    agent = PILCO("Pendulum-v1", seed=0, task={"start_mean": None, "start_std": None}, **TINY)
     env = agent.get_env()
     data = Transitions(torch.zeros(4, 3, dtype=torch.float64), torch.zeros(4, 1, dtype=torch.float64),
                        torch.zeros(4, 3, dtype=torch.float64), torch.zeros(4, dtype=torch.float64),

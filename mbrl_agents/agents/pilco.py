@@ -133,16 +133,19 @@ def _task_for(env_id: str | None, env_kwargs: dict[str, Any]) -> PILCOTask | Non
     """The shipped task of a known env (None for others)."""
     if env_id in ("mbrl/PendulumSwingUp-v0", "Pendulum-v1"):
         sincos = env_kwargs.get("obs", "sincos") == "sincos" or env_id == "Pendulum-v1"
-        # mbrl's swing-up: phi = pi + U(-0.05, 0.05), phi_dot = U(-0.05, 0.05) (std 0.05 / sqrt 3);
-        # Pendulum-v1: theta ~ U(-pi, pi), theta_dot ~ U(-1, 1): no single start, the data's is used
-        start = ((math.pi, 0.0), (0.05 / math.sqrt(3),) * 2) if env_id != "Pendulum-v1" else (None, None)
+        # mbrl's swing-up: phi = pi + U(-0.05, 0.05), phi_dot = U(-0.05, 0.05) (std 0.05 / sqrt 3).
+        # Pendulum-v1 starts anywhere (theta ~ U(-pi, pi), theta_dot ~ U(-1, 1)), which no Gaussian
+        # represents: the search is for PILCO's classic start, hanging down (std 0.1), and the policy
+        # is then run from Pendulum-v1's own starts (results/pilco/README.md: with the data's first
+        # states as p(x0), or the reset distribution's moments, no seed learned).
         noise = float(env_kwargs.get("reset_noise", 0.05)) / math.sqrt(3)
-        std = (noise, noise) if start[1] is not None else None
+        std = (noise, noise) if env_id != "Pendulum-v1" else (0.1, 0.1)
+        start = (math.pi, 0.0)
         # Pendulum-v1 observes [cos, sin, theta_dot] as the swing-up does in "sincos" mode
         mode: pendulum.ObsMode = "sincos" if sincos else "angle"
         return PILCOTask(2, (0,), _tip_cost(1.0, 0.5, cart=False),
                          functools.partial(pendulum.state_from_observation, mode=mode), pendulum.state_diff,
-                         start[0], std)
+                         start, std)
     if env_id == "mbrl/CartPoleSwingUp-v0":
         trig = env_kwargs.get("obs", "state") == "trig"
         noise = float(env_kwargs.get("reset_noise", 0.1))

@@ -148,6 +148,9 @@ class SweepConfig:
     skip: Mapping[str, Sequence[str]] = field(default_factory=dict)
     """Pairs the sweep does not run, ``{algo: [env, ...]}``: where an agent does not apply (LQR on a
     non-linear env) or is not wanted."""
+    extra_seeds: Mapping[str, Sequence[int]] = field(default_factory=dict)
+    """Seeds some algos run besides ``seeds``, ``{algo: [seed, ...]}`` on every env they run: more
+    seeds where a run is cheap (PPO's minutes against PETS' hour)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "algos", tuple(self.algos))
@@ -174,6 +177,12 @@ class SweepConfig:
             for env in skipped:
                 if env not in self.envs:
                     raise SweepError(f"skip[{algo!r}] names env {env!r}, which the sweep does not run")
+        for algo, extra in self.extra_seeds.items():
+            if algo not in self.algos:
+                raise SweepError(f"extra_seeds names algo {algo!r}, which the sweep does not run")
+            if isinstance(extra, (str, int)) or not all(isinstance(v, int) for v in extra):
+                raise SweepError(f"extra_seeds[{algo!r}] must be a list of integer seeds, got {extra!r}")
+        object.__setattr__(self, "extra_seeds", {a: tuple(v) for a, v in self.extra_seeds.items()})
         for algo, settings in self.evaluations.items():
             if algo != "*" and algo not in self.algos:
                 raise SweepError(f"evaluations name algo {algo!r}, which the sweep does not run")
@@ -234,7 +243,13 @@ class SweepConfig:
             tuned: the tuned budget of a pair, for pairs the config gives none (see :func:`validate`).
         """
         return [RunSpec(a, e, s, self.budget(a, e, tuned), *self.evaluation(a, e))
-                for a in self.algos for e in self.envs if e not in self.skip.get(a, ()) for s in self.seeds]
+                for a in self.algos for e in self.envs if e not in self.skip.get(a, ())
+                for s in self.seeds_of(a)]
+
+    def seeds_of(self, algo: str) -> tuple[int, ...]:
+        """``seeds``, then the algo's ``extra_seeds`` that are not among them."""
+        extra = dict.fromkeys(self.extra_seeds.get(algo, ()))
+        return self.seeds + tuple(s for s in extra if s not in self.seeds)
 
     def to_plain(self) -> dict[str, Any]:
         """JSON-safe settings (what ``sweep.json`` holds)."""

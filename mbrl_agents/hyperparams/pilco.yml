@@ -42,11 +42,15 @@ mbrl/PendulumSwingUp-v0:
   task: {cost_width: 1.0}
   gp: {max_points: 200, inducing_points: 100}
 Pendulum-v1:
-  # Measured (results/pilco/README.md, History): does not learn, -1,445 to -1,457 at 600 steps in
-  # 3/3 seeds (threshold -200). Its start angle is uniform on the whole circle, which no Gaussian
-  # p(x0) represents; wider starts and longer horizons did not help (2 probes). Kept as the
-  # measured baseline of PILCO there, not as a working setting.
-  horizon: 30
+  # Per-env settings, measured (results/pilco/README.md, History): the search is for the start
+  # hanging down (the task's p(x0): Pendulum-v1's own starts cover the whole circle, which no
+  # Gaussian represents; the policy then runs from those), over 60 steps (3 s) in trials of the
+  # horizon's length, PILCO's, as on the swing-up: 600 steps are 1 random and 9 optimised trials.
+  # 3 seeds: -445.0, -232.1, -177.1 at 600 steps (threshold -200). With 200-step episodes instead:
+  # -703 to -1,165; the first entry (30 steps, 200-step episodes, the data's first states as
+  # p(x0)): -1,445 to -1,457.
+  horizon: 60
+  trial_steps: 60
   controller: rbf
   n_basis: 30
   n_random: 1
