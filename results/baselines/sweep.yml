@@ -5,7 +5,7 @@
 algos: [sac, td3, ppo]
 envs: [Pendulum-v1, mbrl/PendulumSwingUp-v0]
 seeds: [0, 1, 2]
-extra_seeds: {td3: [3, 4]}  # 5 seeds where a run takes minutes
+extra_seeds: {td3: [3, 4], ppo: [3, 4]}  # 5 seeds where a run takes minutes
 total_timesteps: 20000
 budgets:
   ppo: {Pendulum-v1: 100000, mbrl/PendulumSwingUp-v0: 100000}
