@@ -201,10 +201,8 @@ class BallPaddleStructure:
                 return torch.cat((ball, learned_next), dim=-1)
             except Exception as err:  # noqa: BLE001 -- as in ball_next
                 _compile_failed(err)
-        ball, touch = self.ball_next(x, paddle_next)
-        flight, contact = self._noise_std(ball)
-        return torch.cat((torch.addcmul(ball, torch.where(touch[..., None], contact, flight), eps),
-                          learned_next), dim=-1)
+        mean, std = self.complete(x, u, learned_next)
+        return torch.cat((torch.addcmul(mean[..., :9], std[..., :9], eps), learned_next), dim=-1)
 
     # ------------------------------------------------------------------ identification
 
