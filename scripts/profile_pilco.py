@@ -47,16 +47,16 @@ def main() -> None:
     policy = agent.policy
     data = buffer_transitions(agent.replay_buffer, agent.action_space)  # type: ignore[arg-type]
     starts = agent._buffer_starts(len(data))
-    mu0, S0 = policy.start_distribution(data, starts)
+    mu0, S0, w0 = policy.start_distribution(data, starts)
 
     def forward() -> None:
         with torch.no_grad():
-            policy.trajectory_cost(mu0, S0)
+            policy.trajectory_cost(mu0, S0, w0)
 
     def with_gradient() -> None:
         for p in policy.controller.parameters():
             p.grad = None
-        costs, _ = policy.trajectory_cost(mu0, S0)
+        costs, _ = policy.trajectory_cost(mu0, S0, w0)
         costs[1:].sum().backward()
 
     support = policy.dynamics.posterior().inputs.shape

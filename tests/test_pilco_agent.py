@@ -19,9 +19,11 @@ import envs  # noqa: F401
 from mbrl_agents.agents.base import buffer_transitions
 from mbrl_agents.agents.pilco import (
     MIN_POLICY_SCALE,
+    PENDULUM_V1_START_PIECES,
     PILCO,
     PILCO_TASKS,
     PILCODynamics,
+    StartMixture,
     TrialLimit,
     _task_for,
 )
@@ -155,7 +157,8 @@ def test_fresh_starts_run_only_on_what_the_current_search_leaves(monkeypatch: py
     calls: list[tuple[int, int, Tensor]] = []
 
     def fake_search(uses: list[int], values: list[float]) -> Any:
-        def search(mu0: Tensor, S0: Tensor, state: Any, budget_end: float, eval_cap: int) -> float:
+        def search(mu0: Tensor, S0: Tensor, w0: Tensor, state: Any, budget_end: float,
+                   eval_cap: int) -> float:
             calls.append((state.evaluations, eval_cap, policy.controller.targets.detach().clone()))
             state.evaluations = min(eval_cap, state.evaluations + uses[len(calls) - 1])
             return values[len(calls) - 1]
@@ -215,9 +218,9 @@ def test_optimisation_lowers_the_expected_cost() -> None:
     search = agent.policy.last_search
     data = buffer_transitions(agent.replay_buffer, agent.action_space)
     agent.policy._initialise(data, torch.Generator().manual_seed(123))  # a fresh random policy
-    mu0, S0 = agent.policy.start_distribution(data, agent._buffer_starts(len(data)))
+    mu0, S0, w0 = agent.policy.start_distribution(data, agent._buffer_starts(len(data)))
     with torch.no_grad():
-        fresh = float(agent.policy.trajectory_cost(mu0, S0)[0].sum())
+        fresh = float(agent.policy.trajectory_cost(mu0, S0, w0)[0].sum())
     assert search["expected_cost"] < fresh - 0.01
 
 
@@ -230,10 +233,51 @@ def test_the_gp_noise_is_kept_above_the_snr_cap() -> None:
     assert float(snr.max()) < 600.0
 
 
-def test_pendulum_v1_searches_from_hanging_down() -> None:
-    """Pendulum-v1 starts anywhere on the circle; its task's p(x0) is PILCO's classic start."""
-    task = PILCO("Pendulum-v1", seed=0, **TINY).policy.task
-    assert task.start_mean == (math.pi, 0.0) and task.start_std == (0.1, 0.1)
+def test_pendulum_v1_searches_over_its_whole_start_box() -> None:
+    """Pendulum-v1 starts anywhere on the circle: its task's p(x0) is a mixture with the start box's
+    mean and covariance, theta ~ U(-pi, pi), theta_dot ~ U(-1, 1)."""
+    agent = PILCO("Pendulum-v1", seed=0, **TINY)
+    mixture = agent.policy.task.start_mixture
+    assert mixture is not None and len(mixture.weights) == math.prod(PENDULUM_V1_START_PIECES)
+    means, covs, w = mixture.tensors()
+    mean = w @ means
+    cov = (w[:, None, None] * (covs + (means - mean)[:, :, None] * (means - mean)[:, None, :])).sum(0)
+    torch.testing.assert_close(mean, torch.zeros(2, dtype=torch.float64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(cov, torch.diag(torch.tensor([math.pi**2 / 3, 1 / 3], dtype=torch.float64)))
+    # Monte Carlo: the env's own starts have those moments (and the mixture is what the search uses)
+    env = gym.make("Pendulum-v1")
+    x0 = torch.tensor(np.array([env.unwrapped.state if env.reset(seed=i) else None  # type: ignore[attr-defined]
+                                for i in range(4000)]), dtype=torch.float64)
+    assert torch.allclose(x0.mean(0), mean, atol=0.06) and torch.allclose(torch.cov(x0.T), cov, atol=0.08)
+    z = torch.zeros(2, 3, dtype=torch.float64)  # the data does not enter a task's mixture
+    data = Transitions(z, z[:, :1], z, z[:, 0], torch.zeros(2, dtype=torch.bool))
+    mu0, S0, w0 = agent.policy.start_distribution(data, torch.ones(2, dtype=torch.bool))
+    assert mu0.shape == (len(mixture.weights), 2) and S0.shape == (len(mixture.weights), 2, 2)
+    torch.testing.assert_close(w0, w)
+
+
+def test_start_mixture_from_a_uniform_box_and_its_checks() -> None:
+    m = StartMixture.uniform((0.0, -1.0, 5.0), (2.0, 1.0, 6.0), (2, 3, 1))
+    assert len(m.weights) == 6 and m.state_dim == 3
+    assert m.means[0] == pytest.approx((0.5, -2 / 3, 5.5))
+    assert m.stds[0] == pytest.approx((1 / 12**0.5, (2 / 3) / 12**0.5, 12**-0.5))
+    with pytest.raises(ValueError, match="low < high"):
+        StartMixture.uniform((0.0,), (0.0,))
+    with pytest.raises(ValueError, match="sum to 1"):
+        StartMixture(((0.0,), (1.0,)), ((1.0,), (1.0,)), (0.5, 0.6))
+    with pytest.raises(ValueError, match="stds > 0"):
+        StartMixture(((0.0,),), ((0.0,),), (1.0,))
+    with pytest.raises(ValueError, match="state dims"):
+        PILCO("Pendulum-v1", seed=0, task={"start_low": [0.0], "start_high": [1.0]}, **TINY)
+    with pytest.raises(ValueError, match="go together"):
+        PILCO("Pendulum-v1", seed=0, task={"start_low": [0.0, 0.0]}, **TINY)
+    # a box from the task settings, and a Gaussian override drops the shipped mixture
+    agent = PILCO("Pendulum-v1", seed=0, task={"start_low": [2.0, -0.5], "start_high": [4.0, 0.5],
+                                                "start_pieces": [4, 1]}, **TINY)
+    assert agent.policy.task.start_mixture == StartMixture.uniform((2.0, -0.5), (4.0, 0.5), (4, 1))
+    gaussian = PILCO("Pendulum-v1", seed=0, task={"start_mean": [math.pi, 0.0], "start_std": [0.1, 0.1]},
+                     **TINY)
+    assert gaussian.policy.task.start_mixture is None
 
 
 def test_start_distribution_from_the_data_when_the_task_has_none() -> None:
@@ -245,9 +289,10 @@ def test_start_distribution_from_the_data_when_the_task_has_none() -> None:
     obs = torch.tensor([[1.0, 0.0, 0.5], [0.0, 1.0, 0.0], [-1.0, 0.0, -0.5], [0.0, 1.0, 0.3]],
                        dtype=torch.float64)
     data = Transitions(obs, data.act, obs, data.reward, data.terminated)
-    mean, cov = agent.policy.start_distribution(data, torch.tensor([True, False, True, False]))
-    torch.testing.assert_close(mean, torch.tensor([math.pi / 2, 0.0], dtype=torch.float64))
-    assert env is not None and float(cov[0, 0]) == pytest.approx(float(torch.tensor([0.0, math.pi]).var()))
+    mean, cov, weights = agent.policy.start_distribution(data, torch.tensor([True, False, True, False]))
+    torch.testing.assert_close(mean, torch.tensor([[math.pi / 2, 0.0]], dtype=torch.float64))
+    assert weights.tolist() == [1.0]
+    assert env is not None and float(cov[0, 0, 0]) == pytest.approx(float(torch.tensor([0.0, math.pi]).var()))
 
 
 class _Unbounded(gym.Env[np.ndarray, np.ndarray]):

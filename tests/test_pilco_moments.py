@@ -229,15 +229,21 @@ def test_twenty_step_propagation_matches_monte_carlo_at_every_step() -> None:
     assert float(traj.covs[-1].trace()) > 2 * float(Sigma.trace())  # the test can fail: the spread grows
 
 
+def _policy(kind: str, rbf: RBFPolicy, seed: int) -> RBFPolicy | LinearPolicy:
+    """The RBF policy of :func:`_pieces`, or a linear one with gains large enough to matter."""
+    if kind == "rbf":
+        return rbf
+    policy = LinearPolicy(5, 1)
+    policy.reset(torch.zeros(5, dtype=F64), torch.ones(5, dtype=F64), torch.Generator().manual_seed(seed))
+    with torch.no_grad():
+        policy.weight.mul_(20.0)
+    return policy
+
+
 @pytest.mark.parametrize("kind", ["rbf", "linear"])
 def test_trajectory_gradient_matches_central_differences(kind: str) -> None:
     gp, pol, mu, Sigma, mid, half, cost = _pieces(9)
-    policy: RBFPolicy | LinearPolicy = pol
-    if kind == "linear":
-        policy = LinearPolicy(5, 1)
-        policy.reset(torch.zeros(5, dtype=F64), torch.ones(5, dtype=F64), torch.Generator().manual_seed(0))
-        with torch.no_grad():
-            policy.weight.mul_(20.0)
+    policy = _policy(kind, pol, 0)
     params = list(policy.parameters())
 
     def total() -> Tensor:
@@ -284,3 +290,30 @@ def test_saturating_cost_is_checked() -> None:
         SaturatingCost(((1.0, 0.0), (1.0,)), (0.0, 0.0), 1.0)
     c = SaturatingCost(((1.0, 0.0),), (0.5,), 2.0)
     assert SaturatingCost.from_dict(c.to_dict()) == c
+
+
+@pytest.mark.parametrize("kind", ["rbf", "linear"])
+def test_a_batch_of_starts_propagates_as_each_start_alone(kind: str) -> None:
+    """Leading batch dims (a mixture p(x0)'s components): the batched pass gives every start's
+    trajectory, costs and policy gradient as propagating that start alone does."""
+    gp, pol, mu, Sigma, mid, half, cost = _pieces(11)
+    policy = _policy(kind, pol, 1)
+    g = torch.Generator().manual_seed(12)
+    mus = torch.stack((mu, mu + 0.3 * torch.randn(4, generator=g, dtype=F64), -mu))  # (3, 4)
+    Sigmas = torch.stack((Sigma, _spd(4, 0.05, g), _spd(4, 0.3, g)))  # (3, 4, 4)
+    weights = torch.tensor([0.2, 0.5, 0.3], dtype=F64)
+    params = list(policy.parameters())
+    traj, costs = propagate(gp, policy.bind(), mus, Sigmas, 8, (2,), mid, half, cost)
+    assert traj.means.shape == (3, 9, 4) and traj.covs.shape == (3, 9, 4, 4) and costs.shape == (3, 9)
+    batched_grad = torch.autograd.grad((costs.sum(-1) * weights).sum(), params)
+    alone_grad = [torch.zeros_like(p) for p in params]
+    for k in range(3):
+        t_k, c_k = propagate(gp, policy.bind(), mus[k], Sigmas[k], 8, (2,), mid, half, cost)
+        torch.testing.assert_close(traj.means[k], t_k.means, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(traj.covs[k], t_k.covs, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(costs[k], c_k, rtol=1e-10, atol=1e-12)
+        for acc, gr in zip(alone_grad, torch.autograd.grad(weights[k] * c_k.sum(), params), strict=True):
+            acc.add_(gr)
+    assert float(costs.detach().std(0).max()) > 1e-3  # the starts differ, so the test can fail
+    for a, b in zip(batched_grad, alone_grad, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)

@@ -1,7 +1,8 @@
 """PILCO (Deisenroth & Rasmussen 2011) with SB3's API: GP dynamics, moment-matched policy search.
 
 The loop: ``n_random`` episodes of uniformly random actions; then after every episode fit one
-SE-ARD GP per state dim on the state changes, propagate the start distribution ``p(x0)`` through
+SE-ARD GP per state dim on the state changes, propagate the start distribution ``p(x0)`` (a
+Gaussian, or a :class:`StartMixture` of them, all components in one batched pass) through
 the GP and the policy by moment matching (:func:`mbrl_agents.models.pilco.propagate`) over
 ``horizon`` steps, and minimise the summed expected saturating cost w.r.t. the policy's parameters
 with L-BFGS on the analytic gradient (a time budget, restarts); act with the optimised policy for
@@ -78,6 +79,76 @@ def _difference(a: Tensor, b: Tensor) -> Tensor:
 
 
 @dataclass(frozen=True)
+class StartMixture:
+    """A start distribution ``p(x0) = sum_k w_k N(mean_k, diag(std_k^2))``, for an env whose starts
+    no single Gaussian represents (``Pendulum-v1``: the angle uniform on the whole circle). The
+    policy search minimises the expected cost under the mixture: each component is propagated (all
+    in one batched pass) and their costs are averaged with the weights.
+
+    Args:
+        means: ``(K, n)`` the components' means.
+        stds: ``(K, n)`` their stds (> 0).
+        weights: ``(K,)`` positive, summing to 1.
+    """
+
+    means: tuple[tuple[float, ...], ...]
+    stds: tuple[tuple[float, ...], ...]
+    weights: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        K = len(self.weights)
+        dims = {len(r) for r in (*self.means, *self.stds)}
+        if K < 1 or len(self.means) != K or len(self.stds) != K or len(dims) != 1:
+            raise ValueError(f"StartMixture: means and stds must be (K, n) and weights (K,), got "
+                             f"{len(self.means)}, {len(self.stds)} rows of lengths {sorted(dims)} and {K} "
+                             f"weights")
+        values = [v for r in (*self.means, *self.stds) for v in r] + list(self.weights)
+        if not all(math.isfinite(v) for v in values) or min(min(r) for r in self.stds) <= 0:
+            raise ValueError("StartMixture: means, stds and weights must be finite and the stds > 0")
+        if min(self.weights) <= 0 or abs(sum(self.weights) - 1.0) > 1e-9:
+            raise ValueError(f"StartMixture: weights must be positive and sum to 1, got {self.weights}")
+
+    @property
+    def state_dim(self) -> int:
+        """n."""
+        return len(self.means[0])
+
+    @classmethod
+    def uniform(cls, low: tuple[float, ...], high: tuple[float, ...],
+                pieces: tuple[int, ...] | None = None) -> StartMixture:
+        """A uniform box ``U(low, high)`` as a mixture: dim ``i`` cut into ``pieces[i]`` equal
+        intervals (default 1), one equal-weight component per cell of that grid, centred on the
+        cell with the std of a uniform on it (``width / sqrt(12)``). The mixture's mean and
+        covariance are then the box's exactly (within-cell ``width^2 / 12`` plus the spread of the
+        cell centres), and more pieces follow the flat density more closely.
+
+        Args:
+            low: ``(n,)``.
+            high: ``(n,)`` (each ``> low``).
+            pieces: ``(n,)`` intervals per dim (>= 1); ``K = prod(pieces)``.
+        """
+        n = len(low)
+        pieces = tuple(pieces) if pieces is not None else (1,) * n
+        if len(high) != n or len(pieces) != n or any(h <= lo for lo, h in zip(low, high)) or min(pieces) < 1:
+            raise ValueError(f"StartMixture.uniform: need low < high and pieces >= 1 per dim, got low={low}, "
+                             f"high={high}, pieces={pieces}")
+        axes = [[lo + (j + 0.5) * (h - lo) / k for j in range(k)] for lo, h, k in zip(low, high, pieces)]
+        cell_std = tuple((h - lo) / k / math.sqrt(12.0) for lo, h, k in zip(low, high, pieces))
+        grid = [()]  # type: list[tuple[float, ...]]
+        for axis in axes:
+            grid = [(*g, c) for g in grid for c in axis]
+        K = len(grid)
+        return cls(tuple(grid), (cell_std,) * K, (1.0 / K,) * K)
+
+    def tensors(self) -> tuple[Tensor, Tensor, Tensor]:
+        """``means (K, n)``, ``covs (K, n, n)`` (diagonal) and ``weights (K,)``, float64."""
+        f64 = torch.float64
+        std = torch.tensor(self.stds, dtype=f64)
+        means, weights = torch.tensor(self.means, dtype=f64), torch.tensor(self.weights, dtype=f64)
+        return means, torch.diag_embed(std * std), weights
+
+
+@dataclass(frozen=True)
 class PILCOTask:
     """What PILCO needs to know of an env beyond its spaces.
 
@@ -89,6 +160,9 @@ class PILCOTask:
         state_diff: ``(x', x) -> x' - x`` with angle differences wrapped (the GP's targets).
         start_mean: ``(n,)`` mean of ``p(x0)`` (None: the mean of the episodes' first states).
         start_std: ``(n,)`` its std (None: the first states' std, at least ``min_start_std``).
+        min_start_std: a floor on every start std.
+        start_mixture: ``p(x0)`` as a :class:`StartMixture` instead (then ``start_mean`` and
+            ``start_std`` are unused).
     """
 
     state_dim: int
@@ -99,6 +173,7 @@ class PILCOTask:
     start_mean: tuple[float, ...] | None = None
     start_std: tuple[float, ...] | None = None
     min_start_std: float = 1e-2
+    start_mixture: StartMixture | None = None
 
     def __post_init__(self) -> None:
         n = self.state_dim
@@ -112,6 +187,8 @@ class PILCOTask:
             v = getattr(self, name)
             if v is not None and len(v) != n:
                 raise ValueError(f"{name} must have {n} entries, got {v}")
+        if self.start_mixture is not None and self.start_mixture.state_dim != n:
+            raise ValueError(f"start_mixture has {self.start_mixture.state_dim} state dims, the task {n}")
 
     @property
     def feature_dim(self) -> int:
@@ -134,18 +211,18 @@ def _task_for(env_id: str | None, env_kwargs: dict[str, Any]) -> PILCOTask | Non
     if env_id in ("mbrl/PendulumSwingUp-v0", "Pendulum-v1"):
         sincos = env_kwargs.get("obs", "sincos") == "sincos" or env_id == "Pendulum-v1"
         # mbrl's swing-up: phi = pi + U(-0.05, 0.05), phi_dot = U(-0.05, 0.05) (std 0.05 / sqrt 3).
-        # Pendulum-v1 starts anywhere (theta ~ U(-pi, pi), theta_dot ~ U(-1, 1)), which no Gaussian
-        # represents: the search is for PILCO's classic start, hanging down (std 0.1), and the policy
-        # is then run from Pendulum-v1's own starts (results/pilco/README.md: with the data's first
-        # states as p(x0), or the reset distribution's moments, no seed learned).
         noise = float(env_kwargs.get("reset_noise", 0.05)) / math.sqrt(3)
-        std = (noise, noise) if env_id != "Pendulum-v1" else (0.1, 0.1)
-        start = (math.pi, 0.0)
         # Pendulum-v1 observes [cos, sin, theta_dot] as the swing-up does in "sincos" mode
         mode: pendulum.ObsMode = "sincos" if sincos else "angle"
-        return PILCOTask(2, (0,), _tip_cost(1.0, 0.5, cart=False),
-                         functools.partial(pendulum.state_from_observation, mode=mode), pendulum.state_diff,
-                         start, std)
+        state = functools.partial(pendulum.state_from_observation, mode=mode)
+        cost = _tip_cost(1.0, 0.5, cart=False)
+        if env_id == "Pendulum-v1":
+            # Pendulum-v1 starts anywhere, theta ~ U(-pi, pi) and theta_dot ~ U(-1, 1), which no one
+            # Gaussian represents (results/pilco/README.md: with the data's first states as p(x0), or
+            # the reset distribution's moments, no seed learned): p(x0) is that box as a mixture.
+            mixture = StartMixture.uniform((-math.pi, -1.0), (math.pi, 1.0), PENDULUM_V1_START_PIECES)
+            return PILCOTask(2, (0,), cost, state, pendulum.state_diff, start_mixture=mixture)
+        return PILCOTask(2, (0,), cost, state, pendulum.state_diff, (math.pi, 0.0), (noise, noise))
     if env_id == "mbrl/CartPoleSwingUp-v0":
         trig = env_kwargs.get("obs", "state") == "trig"
         noise = float(env_kwargs.get("reset_noise", 0.1))
@@ -155,6 +232,10 @@ def _task_for(env_id: str | None, env_kwargs: dict[str, Any]) -> PILCOTask | Non
                          cartpole.state_diff, (0.0, 0.0, math.pi, 0.0), (noise,) * 4)
     return None
 
+
+#: Pieces of Pendulum-v1's start box in :class:`StartMixture` (angle, velocity): 8 arcs of 45 degrees
+#: (std 0.23 rad each) and the whole velocity range.
+PENDULUM_V1_START_PIECES: tuple[int, int] = (8, 1)
 
 #: The env ids with a shipped :class:`PILCOTask` (the cost: the pole tip's distance to upright).
 PILCO_TASKS: tuple[str, ...] = ("mbrl/PendulumSwingUp-v0", "mbrl/CartPoleSwingUp-v0", "Pendulum-v1")
@@ -254,7 +335,8 @@ class PILCOPolicy(PlannerPolicy):
         n_basis: RBF centres M.
         gp: :class:`~mbrl_agents.models.gp.GPConfig` overrides.
         task: a :class:`PILCOTask` as plain data (``angle_dims``, ``cost``, ``start_mean``,
-            ``start_std``) for an env without a shipped one (its observation is then the state).
+            ``start_std``, or a uniform start box ``start_low``, ``start_high``, ``start_pieces``)
+            for an env without a shipped one (its observation is then the state).
         max_evaluations: cost-and-gradient evaluations per optimisation (over all restarts).
         time_budget_s: wall-clock budget per optimisation.
         restarts: extra optimisations from a fresh random policy (the best result is kept).
@@ -318,17 +400,23 @@ class PILCOPolicy(PlannerPolicy):
 
     # ------------------------------------------------------------------ policy search
 
-    def start_distribution(self, data: Transitions, starts: Tensor) -> tuple[Tensor, Tensor]:
-        """``p(x0)``: the task's, or the mean / std of the episodes' first states.
+    def start_distribution(self, data: Transitions, starts: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``p(x0)`` as ``K`` weighted Gaussians: the task's mixture, its Gaussian, or the mean / std
+        of the episodes' first states (``K = 1``).
 
         Args:
             data: every transition.
             starts: bool ``(N,)``: transition ``i`` begins an episode.
 
         Returns:
-            ``mean (n,)`` and ``cov (n, n)`` (diagonal).
+            ``means (K, n)``, ``covs (K, n, n)`` (diagonal, every std at least ``min_start_std``) and
+            ``weights (K,)``.
         """
         t = self.task
+        if t.start_mixture is not None:
+            means, covs, weights = t.start_mixture.tensors()
+            floor = torch.full((t.state_dim,), t.min_start_std**2, dtype=torch.float64)
+            return means, torch.maximum(covs, torch.diag(floor)), weights
         if t.start_mean is not None and t.start_std is not None:
             mean = torch.tensor(t.start_mean, dtype=torch.float64)
             std = torch.tensor(t.start_std, dtype=torch.float64)
@@ -339,18 +427,31 @@ class PILCOPolicy(PlannerPolicy):
             if t.start_std is not None:
                 std = torch.tensor(t.start_std, dtype=torch.float64)
         std = std.clamp_min(t.min_start_std)
-        return mean, torch.diag(std * std)
+        return mean[None], torch.diag(std * std)[None], torch.ones(1, dtype=torch.float64)
 
-    def trajectory_cost(self, mu0: Tensor, Sigma0: Tensor) -> tuple[Tensor, Tensor]:
-        """The expected cost of each state of a moment-matched trajectory under the current policy.
+    def trajectory_cost(self, mu0: Tensor, Sigma0: Tensor,
+                        weights: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """The expected cost of each state of a moment-matched trajectory under the current policy,
+        from one start Gaussian or a mixture (:meth:`start_distribution`).
+
+        Args:
+            mu0: ``(n,)`` or ``(K, n)`` the start means.
+            Sigma0: ``(n, n)`` or ``(K, n, n)``.
+            weights: ``(K,)`` the components' weights (None: one Gaussian, or equal weights).
 
         Returns:
-            ``costs (H + 1,)`` (differentiable w.r.t. the policy's parameters) and the means ``(H +
-            1, n)``.
+            ``costs (H + 1,)`` (the mixture's: the weighted mean over the components; differentiable
+            w.r.t. the policy's parameters) and the means ``(H + 1, n)`` (``(K, H + 1, n)`` for a
+            mixture).
         """
         t = self.task
+        if mu0.ndim == 2 and mu0.shape[0] == 1:  # one Gaussian: the unbatched pass
+            mu0, Sigma0 = mu0[0], Sigma0[0]
         traj, costs = propagate(self.dynamics, self.controller.bind(), mu0, Sigma0, self.horizon,
                                 t.angle_dims, self.u_mid, self.u_half, t.cost, self.include_noise)
+        if costs.ndim == 2:  # (K, H + 1)
+            w = weights if weights is not None else costs.new_full((costs.shape[0],), 1.0 / costs.shape[0])
+            costs = w.to(costs) @ costs
         return costs, traj.means
 
     def _initialise(self, data: Transitions, generator: torch.Generator) -> None:
@@ -388,7 +489,7 @@ class PILCOPolicy(PlannerPolicy):
             PlanningError: if no start gave a finite expected cost.
         """
         t0 = time.perf_counter()
-        mu0, S0 = self.start_distribution(data, starts)
+        mu0, S0, w0 = self.start_distribution(data, starts)
         generator = torch.Generator().manual_seed(self.seed_value + 7919 * (1 + len(data)))
         if not self.improved:
             self._initialise(data, generator)
@@ -406,7 +507,7 @@ class PILCOPolicy(PlannerPolicy):
                 if eval_cap <= search.evaluations or budget_end <= now:
                     break
                 self._initialise(data, generator)
-            value = self._lbfgs(mu0, S0, search, budget_end, eval_cap)
+            value = self._lbfgs(mu0, S0, w0, search, budget_end, eval_cap)
             search.restarts.append(value)
             if value < search.best:
                 search.best, best_index = value, start
@@ -416,7 +517,7 @@ class PILCOPolicy(PlannerPolicy):
                                 f"evaluations); the GP may be degenerate (check model/snr_max)")
         self.controller.load_state_dict(best_state)
         with torch.no_grad():
-            costs, means = self.trajectory_cost(mu0, S0)
+            costs, _ = self.trajectory_cost(mu0, S0, w0)
         self.improved = True
         self.last_search = {
             "expected_cost": float(costs.sum()), "optimisation_s": time.perf_counter() - t0,
@@ -427,7 +528,8 @@ class PILCOPolicy(PlannerPolicy):
         self.predicted_costs = costs.detach().clone()
         return dict(self.last_search)
 
-    def _lbfgs(self, mu0: Tensor, S0: Tensor, search: _Search, budget_end: float, eval_cap: int) -> float:
+    def _lbfgs(self, mu0: Tensor, S0: Tensor, w0: Tensor, search: _Search, budget_end: float,
+               eval_cap: int) -> float:
         """L-BFGS from the current parameters until the budget ends; leaves the best point found in
         the controller and returns its loss (``inf`` if none was finite)."""
         params = [p for p in self.controller.parameters()]
@@ -442,7 +544,7 @@ class PILCOPolicy(PlannerPolicy):
             opt.zero_grad()
             search.evaluations += 1
             try:
-                costs, _ = self.trajectory_cost(mu0, S0)
+                costs, _ = self.trajectory_cost(mu0, S0, w0)
                 loss = costs[1:].sum()
                 if not bool(torch.isfinite(loss)):
                     raise ValueError("non-finite expected cost")
@@ -493,11 +595,11 @@ def _resolve_task(env_id: str | None, env_kwargs: dict[str, Any], task: dict[str
         raise ValueError(f"PILCO needs a flat Box observation space, got {observation_space}")
     known = _task_for(env_id, env_kwargs)
     task = dict(task or {})
-    valid = {"angle_dims", "cost", "cost_width", "start_mean", "start_std", "min_start_std"}
-    unknown = sorted(set(task) - valid)
+    valid = ("angle_dims", "cost", "cost_width", "start_mean", "start_std", "min_start_std", "start_low",
+             "start_high", "start_pieces")
+    unknown = sorted(set(task) - set(valid))
     if unknown:
-        raise ValueError(f"unknown PILCO task settings {unknown}; valid: angle_dims, cost, cost_width, "
-                         f"start_mean, start_std, min_start_std")
+        raise ValueError(f"unknown PILCO task settings {unknown}; valid: {', '.join(valid)}")
     cost = task.get("cost")
     if isinstance(cost, dict):
         cost = SaturatingCost.from_dict(cost)
@@ -519,11 +621,24 @@ def _resolve_task(env_id: str | None, env_kwargs: dict[str, Any], task: dict[str
         return None if v is None else tuple(float(a) for a in v)
 
     base = known or PILCOTask(n, tuple(int(a) for a in task.get("angle_dims", ())), cost)  # type: ignore[arg-type]
+    # p(x0): a uniform box given as start_low / start_high (a mixture); else a Gaussian given as
+    # start_mean / start_std (None: from the data) replaces the shipped one, mixture or not
+    mixture = base.start_mixture
+    if "start_low" in task or "start_high" in task:
+        if "start_low" not in task or "start_high" not in task:
+            raise ValueError("task['start_low'] and task['start_high'] go together (a uniform start box)")
+        pieces = task.get("start_pieces")
+        mixture = StartMixture.uniform(floats(task["start_low"]) or (), floats(task["start_high"]) or (),
+                                       None if pieces is None else tuple(int(k) for k in pieces))
+    elif "start_pieces" in task:
+        raise ValueError("task['start_pieces'] needs task['start_low'] and task['start_high']")
+    elif "start_mean" in task or "start_std" in task:
+        mixture = None
     return PILCOTask(
         base.state_dim, tuple(int(a) for a in task.get("angle_dims", base.angle_dims)),
         cost if cost is not None else base.cost, base.state_from_obs, base.state_diff,
         floats(task.get("start_mean", base.start_mean)), floats(task.get("start_std", base.start_std)),
-        float(task.get("min_start_std", base.min_start_std)))
+        float(task.get("min_start_std", base.min_start_std)), mixture)
 
 
 class TrialLimit(VecEnvWrapper):
@@ -598,7 +713,8 @@ class PILCO(ModelBasedAlgorithm):
         gp: :class:`~mbrl_agents.models.gp.GPConfig` overrides (defaults here: ``max_snr=500``,
             ``max_lengthscale_ratio=100``, ``max_points=600``).
         task: :class:`PILCOTask` settings as plain data for envs without a shipped task
-            (``cost``, ``angle_dims``, ``start_mean``, ``start_std``) or to override one.
+            (``cost``, ``angle_dims``, ``start_mean``, ``start_std``; ``start_low``, ``start_high`` and
+            ``start_pieces`` for a uniform start box as a :class:`StartMixture`) or to override one.
         max_evaluations: cost-and-gradient evaluations per policy optimisation (all restarts).
         time_budget_s: wall-clock budget of a policy optimisation.
         restarts: at most this many extra searches per episode from fresh random policies, on
@@ -730,4 +846,4 @@ class PILCO(ModelBasedAlgorithm):
         return [*super()._excluded_save_params(), "_episode_states"]
 
 
-__all__ = ["PILCO", "PILCODynamics", "PILCOPolicy", "PILCOTask", "PILCO_TASKS", "TrialLimit"]
+__all__ = ["PILCO", "PILCODynamics", "PILCOPolicy", "PILCOTask", "PILCO_TASKS", "StartMixture", "TrialLimit"]

@@ -20,6 +20,10 @@ The features and the saturation are exact for a Gaussian input (sums of sines of
 for a Gaussian input too. PILCO's approximations are to treat what each stage passes on (the
 features, the actions, the GP's input) as Gaussian with those exact moments, and so the chaining
 ``Cov[x, y] ~= Cov[x, z] V`` and the projection of every step onto a Gaussian.
+
+Every moment function takes leading batch dims ``...`` (``mu (..., n)``, ``Sigma (..., n, n)``):
+a batch of start Gaussians, e.g. the components of a mixture ``p(x0)``, propagates in one pass
+with the same number of dispatched ops as one Gaussian.
 ``tests/test_pilco_moments.py`` checks every piece against 10^5 Monte-Carlo samples, steps against
 Monte Carlo that re-fits a Gaussian after every stage, and the trajectory's gradient against
 finite differences.
@@ -54,11 +58,11 @@ def sin_moments(m: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     By Stein's lemma ``Cov[z, sin z] = S diag(E[cos z])``.
 
     Args:
-        m: ``(k,)`` mean.
-        S: ``(k, k)`` covariance.
+        m: ``(..., k)`` mean.
+        S: ``(..., k, k)`` covariance.
 
     Returns:
-        ``mean (k,)``, ``cov (k, k)`` and ``E[cos z] (k,)``.
+        ``mean (..., k)``, ``cov (..., k, k)`` and ``E[cos z] (..., k)``.
     """
     e = torch.exp(-0.5 * torch.diagonal(S, dim1=-2, dim2=-1))
     mean = e * torch.sin(m)
@@ -87,29 +91,29 @@ def trig_features(mu: Tensor, Sigma: Tensor, angle_dims: Sequence[int]) -> tuple
     x_A + pi / 2]``.
 
     Args:
-        mu: ``(n,)``.
-        Sigma: ``(n, n)``.
+        mu: ``(..., n)``.
+        Sigma: ``(..., n, n)``.
         angle_dims: the angle dims ``A``.
 
     Returns:
-        ``mean (F,)``, ``cov (F, F)`` and ``Cov[x, f] (n, F)``.
+        ``mean (..., F)``, ``cov (..., F, F)`` and ``Cov[x, f] (..., n, F)``.
     """
     if not angle_dims:
         return mu, Sigma, Sigma
     n = mu.shape[-1]
     A, P = _split(n, tuple(angle_dims), mu.device)
-    SA = Sigma.index_select(1, A)  # (n, k)
-    mA = mu.index_select(0, A)
-    zm = torch.cat((mA, mA + 0.5 * math.pi))
-    SAA = SA.index_select(0, A)
-    SAA2 = torch.cat((SAA, SAA), 1)
-    s_mean, s_cov, ecos = sin_moments(zm, torch.cat((SAA2, SAA2), 0))
-    C_xs = torch.cat((SA, SA), 1) * ecos  # (n, 2k): Cov[x, z] diag(E cos z)
-    C_Ps = C_xs.index_select(0, P)
-    SxP = Sigma.index_select(1, P)
-    mean = torch.cat((mu.index_select(0, P), s_mean))
-    cov = torch.cat((torch.cat((SxP.index_select(0, P), C_Ps), 1), torch.cat((C_Ps.T, s_cov), 1)), 0)
-    return mean, cov, torch.cat((SxP, C_xs), 1)
+    SA = Sigma.index_select(-1, A)  # (..., n, k)
+    mA = mu.index_select(-1, A)
+    zm = torch.cat((mA, mA + 0.5 * math.pi), -1)
+    SAA = SA.index_select(-2, A)
+    SAA2 = torch.cat((SAA, SAA), -1)
+    s_mean, s_cov, ecos = sin_moments(zm, torch.cat((SAA2, SAA2), -2))
+    C_xs = torch.cat((SA, SA), -1) * ecos[..., None, :]  # (..., n, 2k): Cov[x, z] diag(E cos z)
+    C_Ps = C_xs.index_select(-2, P)
+    SxP = Sigma.index_select(-1, P)
+    mean = torch.cat((mu.index_select(-1, P), s_mean), -1)
+    cov = torch.cat((torch.cat((SxP.index_select(-2, P), C_Ps), -1), torch.cat((C_Ps.mT, s_cov), -1)), -2)
+    return mean, cov, torch.cat((SxP, C_xs), -1)
 
 
 _SPLITS: dict[tuple[int, tuple[int, ...], str], tuple[Tensor, Tensor]] = {}
@@ -134,23 +138,23 @@ def saturate(m: Tensor, S: Tensor, mid: Tensor, half: Tensor) -> tuple[Tensor, T
     ``G = [I, 3 I] diag(E[cos z]) L^T`` (Stein).
 
     Args:
-        m: ``(m,)``.
-        S: ``(m, m)``.
+        m: ``(..., m)``.
+        S: ``(..., m, m)``.
         mid: ``(m,)`` centre of the action box.
         half: ``(m,)`` half its width.
 
     Returns:
-        ``mean (m,)``, ``cov (m, m)`` and ``G (m, m)``.
+        ``mean (..., m)``, ``cov (..., m, m)`` and ``G (..., m, m)``.
     """
     k = m.shape[-1]
     eye = torch.eye(k, dtype=m.dtype, device=m.device)
-    zm = torch.cat((m, 3.0 * m))
-    zS = torch.cat((torch.cat((S, 3.0 * S), 1), torch.cat((3.0 * S, 9.0 * S), 1)), 0)
+    zm = torch.cat((m, 3.0 * m), -1)
+    zS = torch.cat((torch.cat((S, 3.0 * S), -1), torch.cat((3.0 * S, 9.0 * S), -1)), -2)
     s_mean, s_cov, ecos = sin_moments(zm, zS)
     L = torch.cat((9.0 * eye, eye), 1) * (half[:, None] / 8.0)  # (m, 2m)
     lift = torch.cat((eye, 3.0 * eye), 1)  # (m, 2m): z = lift^T u~
-    G = (lift * ecos) @ L.T
-    return mid + L @ s_mean, L @ s_cov @ L.T, G
+    G = (lift * ecos[..., None, :]) @ L.T
+    return mid + s_mean @ L.T, L @ s_cov @ L.T, G
 
 
 def squash(u: Tensor, mid: Tensor, half: Tensor) -> Tensor:
@@ -167,7 +171,8 @@ class MomentPolicy(Protocol):
     """A deterministic policy ``u~ = pi(f)`` (before the saturation) in moment form."""
 
     def moments(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``mean (m,)``, ``cov (m, m)`` and ``V (F, m)`` of ``pi(f)`` for ``f ~ N(mean, cov)``."""
+        """``mean (..., m)``, ``cov (..., m, m)`` and ``V (..., F, m)`` (or ``(F, m)``, the same for every
+        batch element) of ``pi(f)`` for ``f ~ N(mean (..., F), cov (..., F, F))``."""
         ...
 
     def bind(self) -> MomentPolicy:
@@ -208,7 +213,7 @@ class LinearPolicy(nn.Module):
     def moments(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """See :class:`MomentPolicy`."""
         W = self.weight
-        return W @ mean + self.bias, W @ cov @ W.T, W.T
+        return mean @ W.T + self.bias, W @ cov @ W.T, W.T
 
     def forward(self, f: Tensor) -> Tensor:
         """``W f + b`` ``(..., m)``."""
@@ -300,40 +305,42 @@ def mean_function_moments(post: GPPosterior, mean: Tensor, cov: Tensor) -> tuple
 
     Args:
         post: ``inputs (M, F)``, ``beta (E, M)``, ``lengthscales (E, F)``, ``signal_var (E,)``.
-        mean: ``(F,)``.
-        cov: ``(F, F)``.
+        mean: ``(..., F)``.
+        cov: ``(..., F, F)``.
 
     Returns:
-        ``mean (E,)``, ``cov (E, E)`` and ``V (F, E)``.
+        ``mean (..., E)``, ``cov (..., E, E)`` and ``V (..., F, E)``.
     """
     Z, beta, ls, sf2 = post.inputs, post.beta, post.lengthscales, post.signal_var
     F = Z.shape[1]
     eye = torch.eye(F, dtype=mean.dtype, device=mean.device)
     il = 1.0 / ls  # (E, F)
-    nu = Z - mean  # (M, F)
-    inn = nu * il[:, None, :]  # (E, M, F): Lambda^-1/2 nu
+    nu = Z - mean[..., None, :]  # (..., M, F)
+    inn = nu[..., None, :, :] * il[:, None, :]  # (..., E, M, F): Lambda^-1/2 nu
     # mean and V: B = Lambda^-1/2 cov Lambda^-1/2 + I
-    LB = torch.linalg.cholesky(il[:, :, None] * cov * il[:, None, :] + eye)
-    t = torch.cholesky_solve(inn.mT, LB).mT  # (E, M, F): B^-1 inn
-    half_logdet = torch.diagonal(LB, dim1=-2, dim2=-1).log().sum(-1)  # (E,)
-    lb = torch.exp(sf2.log()[:, None] - half_logdet[:, None] - 0.5 * (inn * t).sum(-1)) * beta  # (E, M)
+    LB = torch.linalg.cholesky(il[:, :, None] * cov[..., None, :, :] * il[:, None, :] + eye)  # (..., E, F, F)
+    t = torch.cholesky_solve(inn.mT, LB).mT  # (..., E, M, F): B^-1 inn
+    half_logdet = torch.diagonal(LB, dim1=-2, dim2=-1).log().sum(-1)  # (..., E)
+    # (..., E, M):
+    lb = torch.exp(sf2.log()[:, None] - half_logdet[..., None] - 0.5 * (inn * t).sum(-1)) * beta
     m = lb.sum(-1)
-    V = ((lb[:, None, :] @ t)[:, 0, :] * il).T  # (F, E)
+    V = ((lb[..., None, :] @ t)[..., 0, :] * il).mT  # (..., F, E)
     # covariance: all pairs (a, b); Rt = P cov P + I, P = (Lambda_a^-1 + Lambda_b^-1)^1/2
     root = (il[:, None, :] ** 2 + il[None, :, :] ** 2).sqrt()  # (E, E, F)
-    LR = torch.linalg.cholesky(root[..., :, None] * cov * root[..., None, :] + eye)
-    T = (eye - torch.cholesky_inverse(LR)) / (root[..., :, None] * root[..., None, :])  # (E, E, F, F)
-    zeta = nu * (il * il)[:, None, :]  # (E, M, F)
-    log_k = sf2.log()[:, None] - 0.5 * (inn * inn).sum(-1)  # (E, M)
-    zaT = zeta[:, None] @ T  # (E, E, M, F): zeta_a T_ab
-    zbT = zeta[None] @ T  # (E, E, M, F): zeta_b T_ab (T symmetric)
-    u = log_k[:, None, :] + 0.5 * (zaT * zeta[:, None]).sum(-1) \
-        - torch.diagonal(LR, dim1=-2, dim2=-1).log().sum(-1)[..., None]  # (E, E, M)
-    v = log_k[None, :, :] + 0.5 * (zbT * zeta[None]).sum(-1)
-    Q = torch.exp(zaT @ zeta[None].mT + u[..., :, None] + v[..., None, :])  # (E, E, M, M)
-    s = ((beta[:, None, :, None] * Q) * beta[None, :, None, :]).sum((-1, -2))  # (E, E)
-    c = s - m[:, None] * m[None, :]
-    return m, 0.5 * (c + c.T), V
+    LR = torch.linalg.cholesky(root[..., :, None] * cov[..., None, None, :, :] * root[..., None, :] + eye)
+    T = (eye - torch.cholesky_inverse(LR)) / (root[..., :, None] * root[..., None, :])  # (..., E, E, F, F)
+    zeta = nu[..., None, :, :] * (il * il)[:, None, :]  # (..., E, M, F)
+    log_k = sf2.log()[:, None] - 0.5 * (inn * inn).sum(-1)  # (..., E, M)
+    za, zb = zeta[..., :, None, :, :], zeta[..., None, :, :, :]  # (..., E, 1, M, F), (..., 1, E, M, F)
+    zaT = za @ T  # (..., E, E, M, F): zeta_a T_ab
+    zbT = zb @ T  # (..., E, E, M, F): zeta_b T_ab (T symmetric)
+    u = log_k[..., :, None, :] + 0.5 * (zaT * za).sum(-1) \
+        - torch.diagonal(LR, dim1=-2, dim2=-1).log().sum(-1)[..., None]  # (..., E, E, M)
+    v = log_k[..., None, :, :] + 0.5 * (zbT * zb).sum(-1)
+    Q = torch.exp(zaT @ zb.mT + u[..., :, None] + v[..., None, :])  # (..., E, E, M, M)
+    s = ((beta[:, None, :, None] * Q) * beta[None, :, None, :]).sum((-1, -2))  # (..., E, E)
+    c = s - m[..., :, None] * m[..., None, :]
+    return m, 0.5 * (c + c.mT), V
 
 
 class BoundRBF:
@@ -442,30 +449,30 @@ def step(gp: HasMoments, policy: MomentPolicy, mu: Tensor, Sigma: Tensor, angle_
     Args:
         gp: GP on inputs ``[f, u] (F + m)`` with outputs ``delta (n)``.
         policy: the policy before saturation.
-        mu: ``(n,)``.
-        Sigma: ``(n, n)``.
+        mu: ``(..., n)``.
+        Sigma: ``(..., n, n)``.
         angle_dims: the angle dims of the state.
         mid: ``(m,)`` the action box's centre.
         half: ``(m,)`` its half width.
         include_noise: add the GP's noise variances to ``Cov[delta]``.
 
     Returns:
-        ``mu' (n,)``, ``Sigma' (n, n)`` and the features' moments of the start state ``mean (F,)``,
-        ``cov (F, F)``.
+        ``mu' (..., n)``, ``Sigma' (..., n, n)`` and the features' moments of the start state ``mean
+        (..., F)``, ``cov (..., F, F)``.
     """
     mf, Sf, Cxf = trig_features(mu, Sigma, angle_dims)
     mp, Sp, Vp = policy.moments(mf, Sf)
     mu_u, Su, G = saturate(mp, Sp, mid, half)
-    VpG = Vp @ G  # (F, m): V of u w.r.t. f
+    VpG = Vp @ G  # (..., F, m): V of u w.r.t. f
     Cfu = Sf @ VpG
-    m_in = torch.cat((mf, mu_u))
-    S_in = torch.cat((torch.cat((Sf, Cfu), 1), torch.cat((Cfu.T, Su), 1)), 0)
-    S_in = 0.5 * (S_in + S_in.T)
+    m_in = torch.cat((mf, mu_u), -1)
+    S_in = torch.cat((torch.cat((Sf, Cfu), -1), torch.cat((Cfu.mT, Su), -1)), -2)
+    S_in = 0.5 * (S_in + S_in.mT)
     md, Sd, Vd = moment_match(gp, m_in, S_in, include_noise, io="scaled")
-    C_x_in = torch.cat((Cxf, Cxf @ VpG), 1)  # (n, F + m): Cov[x, x~]
-    C = C_x_in @ Vd  # (n, n): Cov[x, delta]
-    S_next = Sigma + Sd + C + C.T
-    return mu + md, 0.5 * (S_next + S_next.T), mf, Sf
+    C_x_in = torch.cat((Cxf, Cxf @ VpG), -1)  # (..., n, F + m): Cov[x, x~]
+    C = C_x_in @ Vd  # (..., n, n): Cov[x, delta]
+    S_next = Sigma + Sd + C + C.mT
+    return mu + md, 0.5 * (S_next + S_next.mT), mf, Sf
 
 
 def propagate(gp: HasMoments, policy: MomentPolicy, mu0: Tensor, Sigma0: Tensor, steps: int,
@@ -476,9 +483,13 @@ def propagate(gp: HasMoments, policy: MomentPolicy, mu0: Tensor, Sigma0: Tensor,
     Differentiable w.r.t. the policy's parameters (and ``mu0``, ``Sigma0``): the gradient of
     ``costs.sum()`` is PILCO's analytic policy gradient.
 
+    Args:
+        mu0: ``(..., n)`` the start mean (leading dims: a batch of starts).
+        Sigma0: ``(..., n, n)`` its covariance.
+
     Returns:
-        The :class:`~mbrl_agents.models.trajectory.Trajectory` (``means (T + 1, n)``, ``covs (T +
-        1, n, n)``) and ``costs (T + 1,)``, ``E[c(x_t)]`` for ``t = 0 .. T``.
+        The :class:`~mbrl_agents.models.trajectory.Trajectory` (``means (..., T + 1, n)``, ``covs
+        (..., T + 1, n, n)``) and ``costs (..., T + 1)``, ``E[c(x_t)]`` for ``t = 0 .. T``.
     """
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
@@ -491,4 +502,4 @@ def propagate(gp: HasMoments, policy: MomentPolicy, mu0: Tensor, Sigma0: Tensor,
         covs.append(Sigma)
     mf, Sf, _ = trig_features(mu, Sigma, angle_dims)
     costs.append(cost.expected(mf, Sf))
-    return Trajectory(torch.stack(means), torch.stack(covs)), torch.stack(costs)
+    return Trajectory(torch.stack(means, -2), torch.stack(covs, -3)), torch.stack(costs, -1)
