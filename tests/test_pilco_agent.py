@@ -246,8 +246,12 @@ def test_pendulum_v1_searches_over_its_whole_start_box() -> None:
     torch.testing.assert_close(cov, torch.diag(torch.tensor([math.pi**2 / 3, 1 / 3], dtype=torch.float64)))
     # Monte Carlo: the env's own starts have those moments (and the mixture is what the search uses)
     env = gym.make("Pendulum-v1")
-    x0 = torch.tensor(np.array([env.unwrapped.state if env.reset(seed=i) else None  # type: ignore[attr-defined]
-                                for i in range(4000)]), dtype=torch.float64)
+
+    def start(seed: int) -> np.ndarray:
+        env.reset(seed=seed)
+        return np.array(env.unwrapped.state)  # type: ignore[attr-defined]  # [theta, theta_dot]
+
+    x0 = torch.tensor(np.stack([start(i) for i in range(4000)]), dtype=torch.float64)
     assert torch.allclose(x0.mean(0), mean, atol=0.06) and torch.allclose(torch.cov(x0.T), cov, atol=0.08)
     z = torch.zeros(2, 3, dtype=torch.float64)  # the data does not enter a task's mixture
     data = Transitions(z, z[:, :1], z, z[:, 0], torch.zeros(2, dtype=torch.bool))
