@@ -46,7 +46,7 @@ Pendulum-v1:
   # own starts (theta ~ U(-pi, pi), theta_dot ~ U(-1, 1)), which the task (agents/pilco.py) gives as
   # a mixture of 8 Gaussians, one per 45-degree arc, with the box's mean and covariance; over 60
   # steps (3 s) in trials of the horizon's length, PILCO's, as on the swing-up: 600 steps are 1
-  # random and 9 optimised trials. 3 seeds: -220.9, -212.9, -174.1 at 600 steps (threshold -200).
+  # random and 9 optimised trials. 5 seeds: -220.9, -212.9, -174.1, -165.6, -128.5 at 600 steps (-200).
   # Searched from the start hanging down instead (std 0.1): -445.0, -232.1, -177.1; the first entry
   # (30 steps, 200-step episodes, the data's first states as p(x0)): -1,445 to -1,457.
   horizon: 60

@@ -5,6 +5,7 @@
 algos: [pilco]
 envs: [mbrl/CartPoleSwingUp-v0, mbrl/PendulumSwingUp-v0, Pendulum-v1]
 seeds: [0, 1, 2]
+extra_seeds: {pilco: [3, 4]}  # run so far on Pendulum-v1 only (its mixture start, 2026-12-22)
 budgets:
   pilco: {mbrl/CartPoleSwingUp-v0: 320, mbrl/PendulumSwingUp-v0: 600, Pendulum-v1: 600}
 evaluations:
