@@ -25,6 +25,7 @@ the horizon.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import time
 import warnings
@@ -134,11 +135,9 @@ class StartMixture:
                              f"high={high}, pieces={pieces}")
         axes = [[lo + (j + 0.5) * (h - lo) / k for j in range(k)] for lo, h, k in zip(low, high, pieces)]
         cell_std = tuple((h - lo) / k / math.sqrt(12.0) for lo, h, k in zip(low, high, pieces))
-        grid = [()]  # type: list[tuple[float, ...]]
-        for axis in axes:
-            grid = [(*g, c) for g in grid for c in axis]
+        grid = tuple(itertools.product(*axes))
         K = len(grid)
-        return cls(tuple(grid), (cell_std,) * K, (1.0 / K,) * K)
+        return cls(grid, (cell_std,) * K, (1.0 / K,) * K)
 
     def tensors(self) -> tuple[Tensor, Tensor, Tensor]:
         """``means (K, n)``, ``covs (K, n, n)`` (diagonal) and ``weights (K,)``, float64."""
@@ -413,21 +412,22 @@ class PILCOPolicy(PlannerPolicy):
             ``weights (K,)``.
         """
         t = self.task
+        f64 = torch.float64
         if t.start_mixture is not None:
-            means, covs, weights = t.start_mixture.tensors()
-            floor = torch.full((t.state_dim,), t.min_start_std**2, dtype=torch.float64)
-            return means, torch.maximum(covs, torch.diag(floor)), weights
-        if t.start_mean is not None and t.start_std is not None:
-            mean = torch.tensor(t.start_mean, dtype=torch.float64)
-            std = torch.tensor(t.start_std, dtype=torch.float64)
+            mix = t.start_mixture
+            means, std, weights = (torch.tensor(v, dtype=f64) for v in (mix.means, mix.stds, mix.weights))
         else:
-            x0 = t.state_from_obs(data.obs[starts].to(torch.float64))
-            mean = x0.mean(0) if t.start_mean is None else torch.tensor(t.start_mean, dtype=torch.float64)
-            std = (x0.std(0) if x0.shape[0] > 1 else torch.zeros_like(mean)).nan_to_num(0.0)
-            if t.start_std is not None:
-                std = torch.tensor(t.start_std, dtype=torch.float64)
+            if t.start_mean is not None and t.start_std is not None:
+                mean, sd = torch.tensor(t.start_mean, dtype=f64), torch.tensor(t.start_std, dtype=f64)
+            else:
+                x0 = t.state_from_obs(data.obs[starts].to(f64))
+                mean = x0.mean(0) if t.start_mean is None else torch.tensor(t.start_mean, dtype=f64)
+                sd = (x0.std(0) if x0.shape[0] > 1 else torch.zeros_like(mean)).nan_to_num(0.0)
+                if t.start_std is not None:
+                    sd = torch.tensor(t.start_std, dtype=f64)
+            means, std, weights = mean[None], sd[None], torch.ones(1, dtype=f64)
         std = std.clamp_min(t.min_start_std)
-        return mean[None], torch.diag(std * std)[None], torch.ones(1, dtype=torch.float64)
+        return means, torch.diag_embed(std * std), weights
 
     def trajectory_cost(self, mu0: Tensor, Sigma0: Tensor,
                         weights: Tensor | None = None) -> tuple[Tensor, Tensor]:
