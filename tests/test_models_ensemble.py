@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from torch import Tensor
 
 import mbrl_agents  # noqa: F401  - registers mbrl/ envs
 from envs.pendulum_swingup import observation
@@ -340,3 +341,36 @@ def test_folded_weights_follow_refits_and_in_place_updates(tiny: GaussianEnsembl
         with torch.no_grad():
             tiny.net.weights[-1].div_(1.5)
     torch.testing.assert_close(tiny.predict_mean(x, u), before)
+
+
+def test_bfloat16_planning_rounds_only_the_change_and_follows_refits(data: Transitions) -> None:
+    """``planning_dtype="bfloat16"``: the particles' predicted change within ~1 % of float32's (the
+    state itself exact), the same noise draws, and new bfloat16 copies after a refit."""
+    cfg = dataclasses.replace(TINY, epochs=20, hidden=(32, 32, 32), planning_dtype="bfloat16")
+    model = GaussianEnsemble(2, 1, cfg)
+    model.fit(data.index(torch.arange(600)))
+    E = model.members
+    g = torch.Generator().manual_seed(6)
+    x = torch.randn(50, 2 * E, 2, generator=g, dtype=F64) * torch.tensor([2.0, 4.0], dtype=F64)
+    u = 2.0 * torch.randn(50, 2 * E, 1, generator=g, dtype=F64)
+    f32 = dataclasses.replace(cfg, planning_dtype="float32")
+
+    def both(noise: bool) -> tuple[Tensor, Tensor]:
+        out = []
+        for c in (f32, cfg):
+            model.config = c
+            out.append(model.sample_particles(x, u, torch.Generator().manual_seed(7), noise=noise))
+        return out[0], out[1]
+
+    for noise in (False, True):
+        ref, low = both(noise)
+        assert low.dtype == F64 and low.shape == x.shape
+        change = (ref - x).abs().mean()
+        assert 0 < float((low - ref).abs().max()) < 0.02 * float(change)
+    ref, _ = both(False)
+    model.fit(data.index(torch.arange(900)))  # new weights: the bfloat16 copies follow
+    ref2, low2 = both(False)
+    assert not torch.allclose(ref2, ref)
+    assert float((low2 - ref2).abs().max()) < 0.02 * float((ref2 - x).abs().mean())
+    with pytest.raises(ValueError, match="planning_dtype"):
+        EnsembleConfig(planning_dtype="float16")  # type: ignore[arg-type]

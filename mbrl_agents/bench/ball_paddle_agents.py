@@ -8,8 +8,11 @@
 - ``decision``: a PETS decision at the shipped BallPaddle settings (``joint_acc``), plain and
   structured (and structured with the smaller :data:`SMALLER_POPULATIONS`, with the narrower
   arm ensemble :data:`NARROW_ARM`, also in ``accuracy``, and with both), beside ``Pendulum-v1``
-  at its shipped settings; closed loop on the real env after a
-  fit on random transitions. Target (issue 15): 50 ms where the ``Pendulum-v1`` decision takes
+  at its shipped settings, and the structured model with the arm's hidden products in bfloat16
+  (:data:`LOW_PRECISION`) at the shipped width and the narrower one; closed loop on the real env after a
+  fit on random transitions, the planners taking turns in 6 rounds of 6 decisions
+  (:func:`interleaved_decisions`); a row's ratio is the median over rounds of its ratio to
+  ``Pendulum-v1``'s time in the same round. Target (issue 15): 50 ms where the ``Pendulum-v1`` decision takes
   30 ms, i.e. at most 5/3 of it on the same machine.
 - ``refit``: the structured model's fit at 5,000 transitions of the juggler: from scratch (the
   schedule's first fit), then warm-started on 10 % more (what a refit of the schedule sees).
@@ -44,6 +47,10 @@ SMALLER_POPULATIONS = (50,)
 #: 500-step episode with >= 10 bounces came at 10,000 steps instead of 1,000, so the shipped
 #: settings keep 128 and 100.
 NARROW_ARM = (64, 64, 64)
+#: The arm ensemble's hidden products in bfloat16 in the planner's hot path (``planning_dtype``
+#: of :class:`~mbrl_agents.models.ensemble.EnsembleConfig`), measured at the shipped size and with
+#: the narrower arm.
+LOW_PRECISION = {"planning_dtype": "bfloat16"}
 REFIT_TARGET_S = 2.0
 
 
@@ -117,7 +124,9 @@ def _label(structure: str | None, ens: dict[str, Any]) -> str:
     """``plain`` or the structure's name, with the arm's width where it is not the shipped one."""
     name = structure or "plain"
     hidden = ens.get("hidden")
-    return f"{name}, arm {len(hidden)} x {hidden[0]}" if hidden and tuple(hidden) == NARROW_ARM else name
+    if hidden and tuple(hidden) == NARROW_ARM:
+        name += f", arm {len(hidden)} x {hidden[0]}"
+    return name + (", bfloat16" if ens.get("planning_dtype") == "bfloat16" else "")
 
 
 def _rmse(err: Any, rows: Any, dims: slice) -> float:
@@ -126,8 +135,8 @@ def _rmse(err: Any, rows: Any, dims: slice) -> float:
     return float(e.square().mean().sqrt()) if e.numel() else float("nan")
 
 
-def _decisions(env_id: str, env_kwargs: dict[str, Any], settings: dict[str, Any], steps: int,
-               quick: bool) -> list[float]:
+def _planner(env_id: str, env_kwargs: dict[str, Any], settings: dict[str, Any], quick: bool) -> Any:
+    """A PETS agent with ``settings`` whose model is fitted on 300 random transitions."""
     import gymnasium as gym
 
     from mbrl_agents.agents import PETS
@@ -138,7 +147,19 @@ def _decisions(env_id: str, env_kwargs: dict[str, Any], settings: dict[str, Any]
     agent = PETS(gym.make(env_id, **env_kwargs), seed=0, **kw)
     agent.learn(300)  # 300 random steps (the schedule's first refit would come at 10**6) ...
     agent.fit_model()  # ... then one fit
-    return closed_loop_decision_ms(agent, gym.make(env_id, **env_kwargs), steps)
+    return agent
+
+
+def interleaved_decisions(planners: list[tuple[Any, str, dict[str, Any]]], rounds: int,
+                          steps: int) -> list[list[list[float]]]:
+    """Decision times ``[round][planner] -> ms of each decision`` of ``(agent, env id, env kwargs)``
+    planners, each closed loop for ``steps`` steps per round (two warm-up decisions dropped), the
+    planners taking turns round by round: on a shared machine whose speed drifts by tens of per
+    cent within a minute, a ratio of two planners' times within one round is what stays put."""
+    import gymnasium as gym
+
+    return [[closed_loop_decision_ms(agent, gym.make(env_id, **kw), steps + 2, seed=1 + r)
+             for agent, env_id, kw in planners] for r in range(rounds)]
 
 
 def bench_ball_paddle_agents(opts: Opts) -> list[Row]:
@@ -156,12 +177,6 @@ def bench_ball_paddle_agents(opts: Opts) -> list[Row]:
         settings = {**settings, "population": 20, "horizon": 8}
         pendulum = {**pendulum, "population": 20, "horizon": 8}
     rows = _accuracy(opts, settings)
-    steps = 6 if opts.quick else 30
-    pend = statistics.median(_decisions("Pendulum-v1", {}, pendulum, steps, opts.quick))
-    rows.append({"part": "decision", "model": "plain", "env": "Pendulum-v1",
-                 "population": pendulum["population"], "horizon": pendulum["horizon"], "median_ms": pend,
-                 "ratio_vs_pendulum": 1.0,
-                 "load_1min": os.getloadavg()[0]})
     shipped = settings["ensemble"]
     sizes = [(None, settings["population"], shipped), ("ball_paddle", settings["population"], shipped)]
     if not opts.quick:
@@ -169,16 +184,30 @@ def bench_ball_paddle_agents(opts: Opts) -> list[Row]:
         narrow = {**shipped, "hidden": list(NARROW_ARM)}
         sizes += [("ball_paddle", settings["population"], narrow)]
         sizes += [("ball_paddle", p, narrow) for p in SMALLER_POPULATIONS]
-    for structure, population, ens in sizes:
-        times = _decisions(ENV, {"action_mode": MODE}, {**settings, "structure": structure,
-                                                         "population": population, "ensemble": ens},
-                           steps, opts.quick)
-        med = statistics.median(times)
+        sizes += [("ball_paddle", settings["population"], {**e, **LOW_PRECISION}) for e in (shipped, narrow)]
+    ball = {"action_mode": MODE}
+    planners: list[tuple[Any, str, dict[str, Any]]] = [
+        (_planner("Pendulum-v1", {}, pendulum, opts.quick), "Pendulum-v1", {})]
+    planners += [(_planner(ENV, ball, {**settings, "structure": structure, "population": population,
+                                       "ensemble": ens}, opts.quick), ENV, ball)
+                 for structure, population, ens in sizes]
+    rounds = 2 if opts.quick else 6
+    times = interleaved_decisions(planners, rounds, 3 if opts.quick else 6)
+    per_planner = [[t for rnd in times for t in rnd[i]] for i in range(len(planners))]
+    # each row's ratio: the median over rounds of its median over Pendulum-v1's in that round
+    ratios = [statistics.median(statistics.median(rnd[i]) / statistics.median(rnd[0]) for rnd in times)
+              for i in range(len(planners))]
+    rows.append({"part": "decision", "model": "plain", "env": "Pendulum-v1",
+                 "population": pendulum["population"], "horizon": pendulum["horizon"],
+                 "median_ms": statistics.median(per_planner[0]), "ratio_vs_pendulum": 1.0,
+                 "load_1min": os.getloadavg()[0]})
+    for (structure, population, ens), t, ratio in zip(sizes, per_planner[1:], ratios[1:], strict=True):
         rows.append({"part": "decision", "model": _label(structure, ens), "env": f"{ENV}@action_mode={MODE}",
-                     "population": population, "horizon": settings["horizon"], "median_ms": med,
-                     "p90_ms": float(np.percentile(times, 90)), "ratio_vs_pendulum": med / pend,
+                     "population": population, "horizon": settings["horizon"],
+                     "median_ms": statistics.median(t),
+                     "p90_ms": float(np.percentile(t, 90)), "ratio_vs_pendulum": ratio,
                      "target": f"<= {DECISION_RATIO_TARGET:.2f}x Pendulum-v1",
-                     "meets_target": med / pend <= DECISION_RATIO_TARGET, "load_1min": os.getloadavg()[0]})
+                     "meets_target": ratio <= DECISION_RATIO_TARGET, "load_1min": os.getloadavg()[0]})
 
     n = 400 if opts.quick else 5000
     data = juggling_transitions(int(1.1 * n), seed=4)

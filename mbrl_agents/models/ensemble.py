@@ -26,6 +26,8 @@ from mbrl_agents.models.base import IOTransform
 from mbrl_agents.models.data import DataError, Transitions, warm_refit
 
 Propagation = Literal["ts1", "tsinf", "mean"]
+PlanningDtype = Literal["float32", "bfloat16"]
+PLANNING_DTYPES: tuple[str, ...] = ("float32", "bfloat16")
 PROPAGATIONS: tuple[str, ...] = ("ts1", "tsinf", "mean")
 _ACTIVATIONS: dict[str, Callable[[Tensor], Tensor]] = {
     "silu": F.silu, "relu": F.relu, "tanh": torch.tanh, "elu": F.elu}
@@ -88,12 +90,23 @@ class EnsembleConfig:
     """Seeds the initial weights, the held-out split, the bootstrap and the shuffling."""
     device: str = "auto"
     """Torch device of the networks; ``"auto"`` picks CUDA when available."""
+    planning_dtype: PlanningDtype = "float32"
+    """Dtype of the hidden layers in the planners' hot path (:meth:`GaussianEnsemble.sample_particles`):
+    ``"float32"`` (the training dtype) or ``"bfloat16"``. The first layer (raw features, the
+    input normalisation folded in) and the output's bias (the de-normalisation) stay in float32,
+    so only the hidden products round to bfloat16's 8 mantissa bits (a relative error of about
+    0.4 % of the predicted change, not of the state). On a CPU with AVX-512 BF16 (and on GPUs)
+    those products run several times faster; elsewhere they may run slower. Training, the
+    moment-matched predictions and the derivatives stay in float32."""
 
     def __post_init__(self) -> None:
         if self.members < 1 or any(h < 1 for h in self.hidden):
             raise ValueError(f"members and hidden widths must be >= 1, got {self.members}, {self.hidden}")
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"unknown activation {self.activation!r}; valid: {', '.join(_ACTIVATIONS)}")
+        if self.planning_dtype not in PLANNING_DTYPES:
+            raise ValueError(f"unknown planning_dtype {self.planning_dtype!r}; valid: "
+                             f"{', '.join(PLANNING_DTYPES)}")
         if self.propagation not in PROPAGATIONS:
             raise ValueError(f"unknown propagation {self.propagation!r}; valid: {', '.join(PROPAGATIONS)}")
         if not 0 < self.holdout_fraction < 1:
@@ -732,6 +745,19 @@ class GaussianEnsemble:
         cache[mixture] = (key, folded)
         return folded
 
+    def _low_precision(self, f: _Folded) -> tuple[list[Tensor], list[Tensor]] | None:
+        """bfloat16 copies ``(weights, biases)`` of ``f``'s layers after the first (index-aligned with
+        ``f``'s; the first entry and the last bias unused), or None for ``planning_dtype`` float32.
+        Cached per folded copy, so rebuilt exactly when :meth:`_folded` rebuilds."""
+        if self.config.planning_dtype == "float32":
+            return None
+        hit = self.__dict__.get("_low_cache")
+        if hit is not None and hit[0] is f:
+            return hit[1]
+        low = ([w.to(torch.bfloat16) for w in f.weights], [b.to(torch.bfloat16) for b in f.biases])
+        self._low_cache = (f, low)
+        return low
+
     def _predict_rows(self, x: Tensor, u: Tensor, member: Tensor) -> tuple[Tensor, Tensor]:
         """Each row through its own member only: ``member (...)`` indices, batch shape of ``x``/``u``.
 
@@ -841,11 +867,19 @@ class GaussianEnsemble:
         z = self.transform.features(x, u).to(self.device, torch.float32)  # (..., K, d)
         d, lead, n = z.shape[-1], batch[:-1], self.n
         h = z.reshape(-1, K // Ee, Ee, d).permute(2, 0, 1, 3).reshape(Ee, -1, d)
+        low = self._low_precision(f)
         last = len(f.weights) - 1
         for i, (w, b) in enumerate(zip(f.weights, f.biases, strict=True)):
-            h = torch.baddbmm(b, h, w)
+            if low is None or i == 0:  # float32: everything, or the raw features' layer
+                h = torch.baddbmm(b, h, w)
+            elif i < last:
+                h = torch.baddbmm(low[1][i], h, low[0][i])
+            else:  # the de-normalising bias added in float32
+                h = torch.bmm(h, low[0][i]).float() + b
             if i < last:
                 h = self.net.act(h)
+                if low is not None and i == 0:
+                    h = h.to(torch.bfloat16)
         delta, logvar = h[..., :n], h[..., n:]
         if noise:
             logvar = f.max_logvar - F.softplus(f.max_logvar - logvar)
