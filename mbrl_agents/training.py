@@ -349,7 +349,8 @@ def train(config: TrainConfig) -> dict[str, Any]:
         ``"final_<key>_mean"``, and ``eval/<key>`` to TensorBoard. ``wall_time_s`` of a resumed
         run counts its time up to the checkpoint it resumed from as well (kept in the checkpoint);
         each evaluation record's ``wall_s`` is the time it took, and ``eval_wall_time_s`` their sum
-        (what of ``wall_time_s`` went to evaluating rather than training).
+        (what of ``wall_time_s`` went to evaluating rather than training); a model-based agent's
+        ``fit_wall_time_s`` is the part of it spent fitting its model.
 
     Raises:
         ConfigError: for an unknown algo or env id or a bad hyper-parameter.
@@ -432,6 +433,8 @@ def train(config: TrainConfig) -> dict[str, Any]:
         "wall_time_s": round(before + time.perf_counter() - start, 3),
         # the evaluations' share of it (a record from a checkpoint written before it was kept has none)
         "eval_wall_time_s": round(sum(float(r.get("wall_s", 0.0)) for r in records), 3),
+        # a model-based agent's model fits' share of it
+        **({"fit_wall_time_s": round(float(model.fit_time_s), 3)} if hasattr(model, "fit_time_s") else {}),
         "eval": records,
         "final_return_mean": records[-1]["return_mean"],
         "final_return_std": records[-1]["return_std"],

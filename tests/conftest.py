@@ -26,8 +26,9 @@ def assert_scalar_tags(log_dir: Path, keys: Iterable[str]) -> None:
 
 
 def without_wall_times(summary: dict[str, Any]) -> dict[str, Any]:
-    """A run summary without its wall-clock fields (``wall_time_s``, ``eval_wall_time_s`` and each
-    evaluation's ``wall_s``): what two runs of the same seed must agree on."""
-    out = {k: v for k, v in summary.items() if k not in ("wall_time_s", "eval_wall_time_s")}
+    """A run summary without its wall-clock fields (``wall_time_s``, ``eval_wall_time_s``,
+    ``fit_wall_time_s`` and each evaluation's ``wall_s``): what two runs of the same seed must agree on."""
+    clock = ("wall_time_s", "eval_wall_time_s", "fit_wall_time_s")
+    out = {k: v for k, v in summary.items() if k not in clock}
     out["eval"] = [{k: v for k, v in record.items() if k != "wall_s"} for record in summary["eval"]]
     return out

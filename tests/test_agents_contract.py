@@ -128,6 +128,8 @@ def test_save_load_round_trip_gives_identical_actions(trained_any: tuple[str, An
     for e, g in zip(expected, got, strict=True):
         np.testing.assert_array_equal(e, g)
     assert loaded.num_timesteps == agent.num_timesteps
+    if hasattr(agent, "fit_time_s"):  # the run's model-fit time so far resumes with the agent
+        assert loaded.fit_time_s == agent.fit_time_s > 0
 
 
 def test_load_without_env_still_predicts(trained_any: tuple[str, Any], tmp_path: Path) -> None:

@@ -61,6 +61,8 @@ SMOKE: dict[str, tuple[str, list[str]]] = {
 }
 #: What an agent may add to the summary (``summary_extras``).
 EXTRA_SUMMARY_KEYS = {"pilco": {"pilco_cost_history", "pilco_searches"}}
+#: The agents that fit a model inside ``learn``: their summaries add ``fit_wall_time_s``.
+MODEL_FITTING = {"ilqr", "lqr", "mbpo", "mbpo-auto", "pets", "pets-auto", "pilco"}
 
 
 def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
@@ -89,7 +91,10 @@ def test_smoke_run_writes_summary_and_tensorboard(algo: str, tmp_path: Path) -> 
                  str(summary_path), "--save-path", str(tmp_path / "model"), *args], tmp_path)
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(summary_path.read_text())
-    assert set(summary) == SUMMARY_KEYS | EXTRA_SUMMARY_KEYS.get(algo, set())
+    fitting = {"fit_wall_time_s"} if algo in MODEL_FITTING else set()
+    assert set(summary) == SUMMARY_KEYS | EXTRA_SUMMARY_KEYS.get(algo, set()) | fitting
+    if fitting:  # the model fits' share of the training time (every smoke budget fits at least once)
+        assert 0 < summary["fit_wall_time_s"] <= summary["wall_time_s"] - summary["eval_wall_time_s"]
     assert (summary["algo"], summary["env"], summary["seed"]) == (algo, env_id, 1)
     budget = int(args[args.index("--total-timesteps") + 1])
     assert summary["total_timesteps"] == budget

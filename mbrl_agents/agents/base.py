@@ -190,7 +190,7 @@ def buffer_transitions(buffer: ReplayBuffer, action_space: spaces.Box,
 
 
 def fit_and_log(fit: Callable[[Transitions], dict[str, float]], data: Transitions, logger: Logger,
-                who: str, num_timesteps: int) -> dict[str, float] | None:
+                who: str, num_timesteps: int, agent: Any = None) -> dict[str, float] | None:
     """Runs a world-model fit and records ``model/...``; None when the data do not allow one yet.
 
     Args:
@@ -199,6 +199,8 @@ def fit_and_log(fit: Callable[[Transitions], dict[str, float]], data: Transition
         logger: SB3's logger.
         who: the agent's name, for messages.
         num_timesteps: env steps so far, for messages.
+        agent: the fit's wall time is added to its ``fit_time_s`` (the run's total, which
+            :func:`~mbrl_agents.training.train` reports as ``fit_wall_time_s``).
 
     Raises:
         PlanningError: if a metric of the fit is not finite (a diverged model).
@@ -212,7 +214,10 @@ def fit_and_log(fit: Callable[[Transitions], dict[str, float]], data: Transition
     bad = [k for k, v in metrics.items() if not math.isfinite(v)]
     if bad:
         raise PlanningError(f"{who}: the model fit diverged (non-finite {', '.join(bad)})")
-    logger.record("model/fit_time_s", time.perf_counter() - t0)
+    elapsed = time.perf_counter() - t0
+    if agent is not None:
+        agent.fit_time_s = float(getattr(agent, "fit_time_s", 0.0)) + elapsed
+    logger.record("model/fit_time_s", elapsed)
     logger.record("model/n_transitions", len(data))
     for key, value in metrics.items():
         logger.record(f"model/{key}", value)
@@ -573,6 +578,9 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
         policy: the policy class (SB3's ``load`` passes it; leave it to the subclass).
     """
 
+    #: wall seconds that ``learn`` spent in model fits (summed over the run; saved with the agent)
+    fit_time_s: float = 0.0
+
     policy_class_default: ClassVar[type[PlannerPolicy]]
     policy: PlannerPolicy
 
@@ -662,7 +670,8 @@ class ModelBasedAlgorithm(SafeLoad, ThreadScope, OffPolicyAlgorithm):
         assert self.replay_buffer is not None
         assert isinstance(self.action_space, spaces.Box)
         data = buffer_transitions(self.replay_buffer, self.action_space)
-        if fit_and_log(self.policy.fit, data, self.logger, type(self).__name__, self.num_timesteps) is None:
+        if fit_and_log(self.policy.fit, data, self.logger, type(self).__name__, self.num_timesteps,
+                       self) is None:
             return
         self._n_updates += 1
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")

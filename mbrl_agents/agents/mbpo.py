@@ -311,6 +311,9 @@ class MBPO(SafeLoad, ThreadScope, SAC):
         ValueError: for settings out of range, or observation spaces that are not flat Boxes.
     """
 
+    #: wall seconds that ``learn`` spent in model fits (summed over the run; saved with the agent)
+    fit_time_s: float = 0.0
+
     def __init__(self, env: GymEnv | str | None, rollout_length: int | list[int] | tuple[int, ...] = 1,
                  rollouts_per_step: int = 400, real_ratio: float = 0.05, model_train_freq: int = 250,
                  model_retain_steps: int = 1000, ensemble: EnsembleConfig | dict[str, Any] | None = None,
@@ -462,7 +465,7 @@ class MBPO(SafeLoad, ThreadScope, SAC):
         data = buffer_transitions(self.replay_buffer, self.action_space)
         # a fit the data do not allow yet is retried after model_train_freq more steps
         self.model_fit_step = self.num_timesteps
-        fit_and_log(self.world_model.fit, data, self.logger, "MBPO", self.num_timesteps)
+        fit_and_log(self.world_model.fit, data, self.logger, "MBPO", self.num_timesteps, self)
 
     def fit_model(self) -> dict[str, float]:
         """Fits the model on every real transition now (e.g. after ``load_replay_buffer``).

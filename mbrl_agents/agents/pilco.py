@@ -814,7 +814,7 @@ class PILCO(ModelBasedAlgorithm):
         assert self.replay_buffer is not None and isinstance(self.action_space, spaces.Box)
         data = buffer_transitions(self.replay_buffer, self.action_space)
         starts = self._buffer_starts(len(data))
-        if fit_and_log(self.policy.fit, data, self.logger, "PILCO", self.num_timesteps) is None:
+        if fit_and_log(self.policy.fit, data, self.logger, "PILCO", self.num_timesteps, self) is None:
             return
         try:
             metrics = self.policy.improve(data, starts)
