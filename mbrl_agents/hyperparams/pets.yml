@@ -31,6 +31,11 @@ mbrl/PendulumSwingUp-v0:
 # apex; otherwise the automatic settings for a 21-D, 3-D-action terminating task (5 x 3 x 128
 # ensemble, warm-started refits every 250 steps). The three modes share these settings on purpose:
 # the action-mode study (results/ball_paddle/) compares the modes, not per-mode tuning.
+# The arm's hidden layers in bfloat16 (`ensemble: {planning_dtype: bfloat16}`) cut a decision from
+# 93.6 to 74.1 ms (make bench of 2026-12-24) and juggled at least as well in the two seeds it ran
+# (13.3 and 14.0 bounces per episode at 10,000 steps against float32's 8.3-12.3;
+# results/ball_paddle/planner_size/, History); the study's runs are float32, so the entry stays
+# float32 until the study is re-run with it.
 mbrl/BallPaddle-v0: &ball_paddle
   structure: ball_paddle
   horizon: 25

@@ -95,9 +95,10 @@ class EnsembleConfig:
     ``"float32"`` (the training dtype) or ``"bfloat16"``. The first layer (raw features, the
     input normalisation folded in) and the output's bias (the de-normalisation) stay in float32,
     so only the hidden products round to bfloat16's 8 mantissa bits (a relative error of about
-    0.4 % of the predicted change, not of the state). On a CPU with AVX-512 BF16 (and on GPUs)
-    those products run several times faster; elsewhere they may run slower. Training, the
-    moment-matched predictions and the derivatives stay in float32."""
+    0.4 % of the predicted change, not of the state). On a CPU with AVX-512 BF16 such a product
+    ran 3.4x faster (5 members x 100 rows x 128 x 128: 75 against 257 us) and a BallPaddle
+    decision 21 % faster (``make bench``); without hardware support it may gain nothing or run
+    slower. Training, the moment-matched predictions and the derivatives stay in float32."""
 
     def __post_init__(self) -> None:
         if self.members < 1 or any(h < 1 for h in self.hidden):

@@ -6,7 +6,7 @@
 algos: [pets, sac, ilqr, mbpo, td3, ppo]
 envs: [mbrl/CartPoleSwingUp-v0]
 seeds: [0, 1, 2]
-extra_seeds: {ilqr: [3, 4], ppo: [3, 4], td3: [3, 4], pets: [3, 4]}  # 5 seeds where a run takes minutes
+extra_seeds: {ilqr: [3, 4], ppo: [3, 4], td3: [3, 4], pets: [3, 4], sac: [3, 4]}  # 5 seeds where a run takes minutes
 total_timesteps: 20000
 budgets:
   pets: {mbrl/CartPoleSwingUp-v0: 400}
