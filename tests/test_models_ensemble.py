@@ -344,7 +344,7 @@ def test_folded_weights_follow_refits_and_in_place_updates(tiny: GaussianEnsembl
 
 
 def test_bfloat16_planning_rounds_only_the_change_and_follows_refits(data: Transitions) -> None:
-    """``planning_dtype="bfloat16"``: the particles' predicted change within ~1 % of float32's (the
+    """``planning_dtype="bfloat16"``: the particles' predicted change within 2 % of float32's (the
     state itself exact), the same noise draws, and new bfloat16 copies after a refit."""
     cfg = dataclasses.replace(TINY, epochs=20, hidden=(32, 32, 32), planning_dtype="bfloat16")
     model = GaussianEnsemble(2, 1, cfg)
