@@ -747,15 +747,16 @@ class GaussianEnsemble:
         return folded
 
     def _low_precision(self, f: _Folded) -> tuple[list[Tensor], list[Tensor]] | None:
-        """bfloat16 copies ``(weights, biases)`` of ``f``'s layers after the first (index-aligned with
-        ``f``'s; the first entry and the last bias unused), or None for ``planning_dtype`` float32.
-        Cached per folded copy, so rebuilt exactly when :meth:`_folded` rebuilds."""
+        """bfloat16 copies of what the bfloat16 path multiplies in it: ``f.weights[1:]`` and the
+        hidden biases ``f.biases[1:-1]`` (the first layer and the output bias stay float32), or
+        None for ``planning_dtype`` float32. Cached per folded copy, so rebuilt exactly when
+        :meth:`_folded` rebuilds."""
         if self.config.planning_dtype == "float32":
             return None
         hit = self.__dict__.get("_low_cache")
         if hit is not None and hit[0] is f:
             return hit[1]
-        low = ([w.to(torch.bfloat16) for w in f.weights], [b.to(torch.bfloat16) for b in f.biases])
+        low = ([w.to(torch.bfloat16) for w in f.weights[1:]], [b.to(torch.bfloat16) for b in f.biases[1:-1]])
         self._low_cache = (f, low)
         return low
 
@@ -874,9 +875,9 @@ class GaussianEnsemble:
             if low is None or i == 0:  # float32: everything, or the raw features' layer
                 h = torch.baddbmm(b, h, w)
             elif i < last:
-                h = torch.baddbmm(low[1][i], h, low[0][i])
+                h = torch.baddbmm(low[1][i - 1], h, low[0][i - 1])
             else:  # the de-normalising bias added in float32
-                h = torch.bmm(h, low[0][i]).float() + b
+                h = torch.bmm(h, low[0][i - 1]).float() + b
             if i < last:
                 h = self.net.act(h)
                 if low is not None and i == 0:
