@@ -341,6 +341,35 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     return out
 
 
+def apply_overrides(defaults: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``defaults`` with ``overrides`` applied: a plain key replaces the value, a dotted key
+    ``outer.inner`` (any depth) replaces one entry of a nested mapping and keeps the others.
+
+    ``ensemble={planning_dtype: bfloat16}`` replaces the whole tuned ``ensemble`` (its members,
+    widths and schedule fall back to the constructor's defaults); ``ensemble.planning_dtype=bfloat16``
+    changes that one setting. Plain keys are applied first, so ``ensemble={...}`` together with
+    ``ensemble.hidden=[64, 64]`` edits the given mapping. Neither argument is modified.
+
+    Raises:
+        HyperparameterError: for a dotted key whose outer value is set and not a mapping, or an
+            empty part (``a..b``, ``.a``).
+    """
+    out = dict(defaults)
+    for key, value in sorted(overrides.items(), key=lambda kv: "." in kv[0]):
+        head, dot, rest = key.partition(".")
+        if not dot:
+            out[key] = value
+            continue
+        if not head or not rest:
+            raise HyperparameterError(f"bad dotted hyper-parameter {key!r}: every part needs a name")
+        inner = out.get(head)
+        if inner is None:
+            inner = {}
+        if not isinstance(inner, Mapping):
+            raise HyperparameterError(f"cannot set {key!r}: {head!r} is {inner!r}, not a mapping")
+        out[head] = apply_overrides(inner, {rest: value})
+    return out
+
 
 register_algo("sac", SAC, "sac.yml")
 register_algo("td3", TD3, "td3.yml")

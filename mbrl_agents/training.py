@@ -37,6 +37,7 @@ from mbrl_agents.algos import (
     ALGOS,
     AlgoSpec,
     HyperparameterError,
+    apply_overrides,
     default_hyperparams,
     env_label,
     get_algo,
@@ -75,7 +76,8 @@ class TrainConfig:
     eval_episodes: int = 5
     """Episodes per evaluation (deterministic policy, separate env)."""
     hyperparams: Mapping[str, Any] = field(default_factory=dict)
-    """Overrides of the shipped per-env hyper-parameters (raw YAML values)."""
+    """Overrides of the shipped per-env hyper-parameters (raw YAML values); a dotted key
+    (``"ensemble.planning_dtype"``) changes one entry of a nested mapping (:func:`apply_overrides`)."""
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     """Keyword arguments for ``gym.make`` of both training and evaluation envs."""
     progress_bar: bool = False
@@ -179,7 +181,7 @@ def prepare(config: TrainConfig) -> PreparedRun:
         kwargs_text = dict(config.env_kwargs)
         raise ConfigError(f"cannot make {config.env} with env_kwargs {kwargs_text}: {err}") from None
     try:
-        raw = {**default_hyperparams(spec, config.env, config.env_kwargs), **dict(config.hyperparams)}
+        raw = apply_overrides(default_hyperparams(spec, config.env, config.env_kwargs), config.hyperparams)
     except ValueError as err:  # spaces the automatic settings do not support
         probe.close()
         raise ConfigError(str(err)) from None
@@ -216,12 +218,17 @@ def prepare(config: TrainConfig) -> PreparedRun:
         device=config.device,
         tensorboard_log=config.tensorboard_log,
     )
-    if spec.takes_policy:
-        policy = kwargs.pop("policy", "MlpPolicy")
-        model = spec.cls(policy, env, **common, **kwargs)
-    else:
-        # model-based agents take the env first (no SB3 policy argument)
-        model = spec.cls(env, **common, **kwargs)
+    try:
+        if spec.takes_policy:
+            policy = kwargs.pop("policy", "MlpPolicy")
+            model = spec.cls(policy, env, **common, **kwargs)
+        else:
+            # model-based agents take the env first (no SB3 policy argument)
+            model = spec.cls(env, **common, **kwargs)
+    except ValueError as err:  # a setting the constructor refuses (an unknown nested key, a bad value)
+        env.close()
+        eval_env.close()
+        raise ConfigError(f"{spec.name} on {config.env}: {err}") from None
     resolved = {
         **dataclasses.asdict(config),
         "total_timesteps": total,
@@ -521,7 +528,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-freq", type=int, default=2_000, help="evaluate every N env steps (0: at the end)")
     p.add_argument("--eval-episodes", type=int, default=5)
     p.add_argument("--hyperparams", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="override tuned hyper-parameters (values read as YAML)")
+                   help="override tuned hyper-parameters (values read as YAML); a dotted key "
+                        "(ensemble.planning_dtype=bfloat16) changes one entry of a nested mapping")
     p.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE",
                    help="keyword arguments for gym.make (values read as YAML)")
     p.add_argument("--progress-bar", action="store_true")

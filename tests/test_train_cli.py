@@ -170,12 +170,37 @@ def test_bad_config_is_one_line_and_exit_code_2(tmp_path: Path) -> None:
         (["--total-timesteps", "-5"], "total_timesteps must be >= 0"),
         (["--env-kwargs", "obs=pixels"], "cannot make mbrl/PendulumSwingUp-v0 with env_kwargs"),
         (["--env-kwargs", "mass=2"], "cannot make mbrl/PendulumSwingUp-v0"),
+        (["--hyperparams", "learning_rate.x=1"], "'learning_rate' is 0.001, not a mapping"),
+        (["--hyperparams", "policy_kwargs..x=1"], "every part needs a name"),
     ],
 )
 def test_bad_config_in_process(argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--algo", "td3", *argv, "--tensorboard-log", ""]) == 2
     err = capsys.readouterr().err
     assert needle in err and err.count("\n") == 1
+
+
+def test_a_constructors_refusal_is_a_one_line_config_error(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["--algo", "pets", "--env", "Pendulum-v1", "--total-timesteps", "0", "--tensorboard-log", ""]
+    assert main([*argv, "--hyperparams", "ensemble.nonsense=1"]) == 2
+    err = capsys.readouterr().err
+    assert "pets on Pendulum-v1: unknown ensemble setting(s) ['nonsense']" in err and err.count("\n") == 1
+
+
+def test_dotted_overrides_change_one_nested_entry_and_keep_the_rest() -> None:
+    from mbrl_agents.algos import apply_overrides, default_hyperparams
+
+    tuned = default_hyperparams(get_algo("pets"), "mbrl/BallPaddle-v0", {"action_mode": "joint_acc"})
+    before = yaml.safe_dump(tuned)
+    out = apply_overrides(tuned, {"ensemble.planning_dtype": "bfloat16", "iterations": 2})
+    assert out["ensemble"] == {**tuned["ensemble"], "planning_dtype": "bfloat16"}
+    assert out["iterations"] == 2 and out["planner_config"] == tuned["planner_config"]
+    assert yaml.safe_dump(tuned) == before  # the tuned settings (YAML anchors shared by entries) untouched
+    # a plain key replaces the whole mapping; dotted keys then edit the given one; new mappings are made
+    out = apply_overrides(tuned, {"ensemble.hidden": [8], "ensemble": {"members": 2}, "a.b.c": 1})
+    assert out["ensemble"] == {"members": 2, "hidden": [8]} and out["a"] == {"b": {"c": 1}}
+    with pytest.raises(HyperparameterError, match="'horizon' is 25, not a mapping"):
+        apply_overrides(tuned, {"horizon.x": 1})
 
 
 def test_hyperparams_are_data_not_code() -> None:
