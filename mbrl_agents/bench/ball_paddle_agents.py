@@ -9,8 +9,9 @@
   structured (and structured with the smaller :data:`SMALLER_POPULATIONS`, with the narrower
   arm ensemble :data:`NARROW_ARM`, also in ``accuracy``, and with both), beside ``Pendulum-v1``
   at its shipped settings, and the structured model with the arm's hidden products in bfloat16
-  (:data:`LOW_PRECISION`) at the shipped width and the narrower one; closed loop on the real env after a
-  fit on random transitions, the planners taking turns in 6 rounds of 6 decisions
+  (:data:`LOW_PRECISION`) at the shipped width and the narrower one, and with bfloat16 and the
+  planner's iterations cut to :data:`FEWER_ITERATIONS` (:data:`FAST_PLANNERS`); closed loop on the
+  real env after a fit on random transitions, the planners taking turns in 6 rounds of 6 decisions
   (:func:`interleaved_decisions`); a row's ratio is the median over rounds of its ratio to
   ``Pendulum-v1``'s time in the same round. Target (issue 15): 50 ms where the ``Pendulum-v1`` decision takes
   30 ms, i.e. at most 5/3 of it on the same machine.
@@ -28,9 +29,9 @@ from typing import Any
 
 from mbrl_agents.bench.harness import Opts, Row, closed_loop_decision_ms
 
-REPORT_FIELDS = ("part", "model", "env", "population", "horizon", "median_ms", "p90_ms", "ratio_vs_pendulum",
-                 "ball_vel_flight", "ball_vel_contact", "ball_pos_contact", "arm_flight", "N", "cold_s",
-                 "warm_s", "target", "meets_target", "load_1min")
+REPORT_FIELDS = ("part", "model", "env", "population", "iterations", "horizon", "median_ms", "p90_ms",
+                 "ratio_vs_pendulum", "ball_vel_flight", "ball_vel_contact", "ball_pos_contact", "arm_flight",
+                 "N", "cold_s", "warm_s", "target", "meets_target", "load_1min")
 """Columns of the section's Markdown table."""
 
 ENV = "mbrl/BallPaddle-v0"
@@ -51,6 +52,14 @@ NARROW_ARM = (64, 64, 64)
 #: of :class:`~mbrl_agents.models.ensemble.EnsembleConfig`), measured at the shipped size and with
 #: the narrower arm.
 LOW_PRECISION = {"planning_dtype": "bfloat16"}
+#: iCEM iterations per decision of the fast planners (shipped: 3). A decision's time is mostly a fixed
+#: cost per model step of a rollout (the ball's kernel, the termination, the dispatch of the arm's
+#: small products), paid once per iteration and horizon step whatever the population: an iteration
+#: less saves more than half the samples do (a probe of 2026-12-25: bfloat16 with 2 iterations
+#: 1.60x Pendulum-v1, with population 50 and 3 iterations 1.82x).
+FEWER_ITERATIONS = 2
+#: Populations measured with bfloat16 and :data:`FEWER_ITERATIONS`.
+FAST_PLANNERS = (100, 80)
 REFIT_TARGET_S = 2.0
 
 
@@ -177,20 +186,22 @@ def bench_ball_paddle_agents(opts: Opts) -> list[Row]:
         settings = {**settings, "population": 20, "horizon": 8}
         pendulum = {**pendulum, "population": 20, "horizon": 8}
     rows = _accuracy(opts, settings)
-    shipped = settings["ensemble"]
-    sizes = [(None, settings["population"], shipped), ("ball_paddle", settings["population"], shipped)]
+    shipped, pop, iters = settings["ensemble"], settings["population"], settings["iterations"]
+    # (structure, population, iCEM iterations, ensemble settings) of each BallPaddle planner
+    sizes = [(None, pop, iters, shipped), ("ball_paddle", pop, iters, shipped)]
     if not opts.quick:
-        sizes += [("ball_paddle", p, shipped) for p in SMALLER_POPULATIONS]
+        sizes += [("ball_paddle", p, iters, shipped) for p in SMALLER_POPULATIONS]
         narrow = {**shipped, "hidden": list(NARROW_ARM)}
-        sizes += [("ball_paddle", settings["population"], narrow)]
-        sizes += [("ball_paddle", p, narrow) for p in SMALLER_POPULATIONS]
-        sizes += [("ball_paddle", settings["population"], {**e, **LOW_PRECISION}) for e in (shipped, narrow)]
+        sizes += [("ball_paddle", pop, iters, narrow)]
+        sizes += [("ball_paddle", p, iters, narrow) for p in SMALLER_POPULATIONS]
+        sizes += [("ball_paddle", pop, iters, {**e, **LOW_PRECISION}) for e in (shipped, narrow)]
+        sizes += [("ball_paddle", p, FEWER_ITERATIONS, {**shipped, **LOW_PRECISION}) for p in FAST_PLANNERS]
     ball = {"action_mode": MODE}
     planners: list[tuple[Any, str, dict[str, Any]]] = [
         (_planner("Pendulum-v1", {}, pendulum, opts.quick), "Pendulum-v1", {})]
     planners += [(_planner(ENV, ball, {**settings, "structure": structure, "population": population,
-                                       "ensemble": ens}, opts.quick), ENV, ball)
-                 for structure, population, ens in sizes]
+                                       "iterations": iterations, "ensemble": ens}, opts.quick), ENV, ball)
+                 for structure, population, iterations, ens in sizes]
     rounds = 2 if opts.quick else 6
     times = interleaved_decisions(planners, rounds, 3 if opts.quick else 6)
     per_planner = [[t for rnd in times for t in rnd[i]] for i in range(len(planners))]
@@ -199,11 +210,13 @@ def bench_ball_paddle_agents(opts: Opts) -> list[Row]:
               for i in range(len(planners))]
     rows.append({"part": "decision", "model": "plain", "env": "Pendulum-v1",
                  "population": pendulum["population"], "horizon": pendulum["horizon"],
+                 "iterations": pendulum["iterations"],
                  "median_ms": statistics.median(per_planner[0]), "ratio_vs_pendulum": 1.0,
                  "load_1min": os.getloadavg()[0]})
-    for (structure, population, ens), t, ratio in zip(sizes, per_planner[1:], ratios[1:], strict=True):
+    for (structure, population, iterations, ens), t, ratio in zip(sizes, per_planner[1:], ratios[1:],
+                                                                 strict=True):
         rows.append({"part": "decision", "model": _label(structure, ens), "env": f"{ENV}@action_mode={MODE}",
-                     "population": population, "horizon": settings["horizon"],
+                     "population": population, "iterations": iterations, "horizon": settings["horizon"],
                      "median_ms": statistics.median(t),
                      "p90_ms": float(np.percentile(t, 90)), "ratio_vs_pendulum": ratio,
                      "target": f"<= {DECISION_RATIO_TARGET:.2f}x Pendulum-v1",
