@@ -35,7 +35,11 @@ mbrl/PendulumSwingUp-v0:
 # 93.6 to 74.1 ms (make bench of 2026-12-24) and juggled at least as well in the two seeds it ran
 # (13.3 and 14.0 bounces per episode at 10,000 steps against float32's 8.3-12.3;
 # results/ball_paddle/planner_size/, History); the study's runs are float32, so the entry stays
-# float32 until the study is re-run with it.
+# float32 until the study is re-run with it. The fastest planner that juggles: bfloat16 with 2 iCEM
+# iterations and population 80 (`--hyperparams iterations=2 population=80
+# ensemble.planning_dtype=bfloat16`): 1.36x Pendulum-v1's decision (the issue's target 5/3; this
+# entry 2.79x; make bench of 2026-12-25), the criterion in 3/3 seeds within 10,000 steps and 6.3-14.0
+# bounces per episode at 10,000 (joint_acc; results/ball_paddle/README.md, History).
 mbrl/BallPaddle-v0: &ball_paddle
   structure: ball_paddle
   horizon: 25
