@@ -182,7 +182,7 @@ def prepare(config: TrainConfig) -> PreparedRun:
         raise ConfigError(f"cannot make {config.env} with env_kwargs {kwargs_text}: {err}") from None
     try:
         raw = apply_overrides(default_hyperparams(spec, config.env, config.env_kwargs), config.hyperparams)
-    except ValueError as err:  # spaces the automatic settings do not support
+    except ValueError as err:  # spaces the automatic settings do not support, a bad dotted override
         probe.close()
         raise ConfigError(str(err)) from None
     if not isinstance(probe.action_space, gym.spaces.Box):
