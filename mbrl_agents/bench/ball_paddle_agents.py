@@ -58,9 +58,8 @@ LOW_PRECISION = {"planning_dtype": "bfloat16"}
 #: less saves more than half the samples do (a probe of 2026-12-25: bfloat16 with 2 iterations
 #: 1.60x Pendulum-v1, with population 50 and 3 iterations 1.82x).
 FEWER_ITERATIONS = 2
-#: Populations measured with bfloat16 and :data:`FEWER_ITERATIONS`. Population 80 ran three
-#: 10,000-step seeds of joint_acc (results/ball_paddle/README.md, "A fast planner that juggles"):
-#: the criterion in 3/3 and 6.3-14.0 bounces per episode at 10,000 steps.
+#: Populations measured with bfloat16 and :data:`FEWER_ITERATIONS`; how population 80 juggles is
+#: in results/ball_paddle/README.md ("A fast planner that juggles").
 FAST_PLANNERS = (100, 80)
 REFIT_TARGET_S = 2.0
 
