@@ -435,6 +435,8 @@ class BallPaddleEnv(MujocoEnv):
         self._robot_model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
         self._robot_model.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_INVDISCRETE)
         self._robot_data = mujoco.MjData(self._robot_model)
+        self._robot_site = mujoco.mj_name2id(self._robot_model, mujoco.mjtObj.mjOBJ_SITE, "paddle_top")
+        self._robot_paddle_body = mujoco.mj_name2id(self._robot_model, mujoco.mjtObj.mjOBJ_BODY, "quill")
         # implicit damping h D for the discrete-time correction of the operational-space law
         self._hdamping = np.diag(self._h * m.dof_damping[:3])
         self._eps_eye = self.opspace_eps * np.eye(3)
@@ -590,7 +592,7 @@ class BallPaddleEnv(MujocoEnv):
         mujoco.mj_inverse(self._robot_model, rd)
         return rd.qfrc_inverse.copy()
 
-    def _opspace_torque(self, xacc: np.ndarray) -> np.ndarray:
+    def _opspace_torque(self, xacc: np.ndarray, robot: bool = False) -> np.ndarray:
         """Torques that give the paddle point the acceleration ``xacc (3,)``: operational space.
 
         ``tau = J^T Lambda (xacc - Jdot qdot) + bias - passive`` with
@@ -598,17 +600,79 @@ class BallPaddleEnv(MujocoEnv):
         quantities of the current state (``mj_step1``). ``M`` includes the implicit integrator's
         damping term ``h D``, so that the discrete step realises the commanded acceleration rather
         than the continuous-time one (without it the error is ~0.1 % in z as well).
+
+        Args:
+            xacc: ``(3,)`` wanted acceleration of the paddle top (m/s^2, world).
+            robot: evaluate on the robot-only model's data (the arm's dofs are its only dofs;
+                see :meth:`paddle_acceleration_action`) instead of the simulation's.
         """
-        m, d = self.model, self.data
-        mujoco.mj_jacSite(m, d, self._jacp, None, self._site)
-        mujoco.mj_jacDot(m, d, self._jdot, None, d.site_xpos[self._site], self._paddle_body)
-        mujoco.mj_fullM(m, d, self._mfull)
-        J = self._jacp[:, :3]
+        m, d = (self._robot_model, self._robot_data) if robot else (self.model, self.data)
+        jacp, jdot, mfull = self._jacobians(m, d)
+        J = jacp[:, :3]
         qd = d.qvel[0:3]
-        m_inv = _inv3(self._mfull[:3, :3] + self._hdamping)
+        m_inv = _inv3(mfull[:3, :3] + self._hdamping)
         lam = _inv3(J @ m_inv @ J.T + self._eps_eye)
-        f = lam @ (xacc - self._jdot[:, :3] @ qd)
+        f = lam @ (xacc - jdot[:, :3] @ qd)
         return J.T @ f + d.qfrc_bias[0:3] - d.qfrc_passive[0:3]
+
+    def _jacobians(self, m: mujoco.MjModel, d: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The paddle top's Jacobian, its time derivative and the mass matrix, in ``m``'s dofs."""
+        if m is self.model:
+            jacp, jdot, mfull, site, body = self._jacp, self._jdot, self._mfull, self._site, self._paddle_body
+        else:
+            jacp, jdot, mfull = np.zeros((3, m.nv)), np.zeros((3, m.nv)), np.zeros((m.nv, m.nv))
+            site, body = self._robot_site, self._robot_paddle_body
+        mujoco.mj_jacSite(m, d, jacp, None, site)
+        mujoco.mj_jacDot(m, d, jdot, None, d.site_xpos[site], body)
+        mujoco.mj_fullM(m, d, mfull)
+        return jacp, jdot, mfull
+
+    def paddle_acceleration_action(self, obs: np.ndarray, xacc: np.ndarray) -> np.ndarray:
+        """The action of this env's ``action_mode`` that commands the paddle top's acceleration.
+
+        A controller written in operational space
+        (:class:`envs.ball_paddle_scripted.ScriptedJuggler`) acts in every mode through this:
+        ``opspace_acc`` scales ``xacc``; ``joint_acc`` solves ``J qacc = xacc - Jdot qdot`` (J is the
+        arm's square 3 x 3 Jacobian); ``torque`` takes the operational-space torque of the step's
+        first state and holds it over the control step (the acceleration modes recompute theirs at
+        every physics step). ``acc_damping`` is undone over the control step (the velocity it ends
+        with is that of ``xacc``). Computed on the robot-only model from the joints in ``obs``
+        (15-20), so any observation of this env's layout works, not only the current one.
+
+        Args:
+            obs: ``(21,)`` observation (only the joint positions and velocities are read).
+            xacc: ``(3,)`` wanted paddle-top acceleration (m/s^2, world).
+
+        Returns:
+            ``(3,)`` float32 action, clipped to ``[-1, 1]``.
+
+        Raises:
+            ValueError: on wrong shapes or non-finite input.
+        """
+        o, acc = np.asarray(obs, dtype=np.float64), np.asarray(xacc, dtype=np.float64)
+        if o.shape != (OBS_DIM,) or acc.shape != (3,):
+            raise ValueError(f"need obs ({OBS_DIM},) and xacc (3,), got {o.shape} and {acc.shape}")
+        if not (np.all(np.isfinite(o)) and np.all(np.isfinite(acc))):
+            raise ValueError("paddle_acceleration_action got a non-finite observation or acceleration")
+        m, d = self._robot_model, self._robot_data
+        d.qpos[:], d.qvel[:], d.qacc[:] = o[15:18], o[18:21], 0.0
+        mujoco.mj_forward(m, d)
+        qd = d.qvel[0:3]
+        if self.action_mode == "torque":
+            return np.clip(self._opspace_torque(acc, robot=True) / self._gear, -1.0, 1.0).astype(np.float32)
+        jacp, jdot, _ = self._jacobians(m, d)
+        if self.action_mode == "joint_acc":
+            want, vel = np.linalg.solve(jacp[:, :3], acc - jdot[:, :3] @ qd), qd
+        else:
+            want, vel = acc, jacp[:, :3] @ qd
+        cmd = want
+        if self.acc_damping > 0:
+            # the env subtracts k v at every physics step: v_N = v_0 r + (cmd / k)(1 - r), r = (1 - k h)^N;
+            # the command whose step ends at v_0 + want N h, i.e. realises ``want`` on average
+            k, h, n = self.acc_damping, self._h, self.frame_skip
+            r = (1.0 - k * h) ** n
+            cmd = k * (vel + want * n * h - vel * r) / (1.0 - r)
+        return np.clip(cmd / self._scale, -1.0, 1.0).astype(np.float32)
 
     def _command(self, action: np.ndarray) -> np.ndarray:
         """The commanded acceleration of the acceleration modes, ``(3,)``."""

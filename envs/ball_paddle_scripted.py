@@ -16,7 +16,10 @@ It proves the task solvable and serves as a reference policy. Every control step
    next control interval.
 
 It only reads the observation; :class:`ScriptedJuggler` has SB3's ``predict`` signature, so
-``stable_baselines3.common.evaluation.evaluate_policy`` can run it.
+``stable_baselines3.common.evaluation.evaluate_policy`` can run it. Its actions are
+``opspace_acc``'s; given an env, it acts in that env's ``action_mode`` instead (through
+:meth:`envs.ball_paddle.BallPaddleEnv.paddle_acceleration_action`), which makes it the reference
+of the normalised score in every mode (``--algo scripted-oracle``).
 """
 
 from __future__ import annotations
@@ -67,12 +70,21 @@ class ScriptedJuggler:
 
     Args:
         params: the controller's settings.
+        env: a ``mbrl/BallPaddle-v0`` env (possibly wrapped) whose ``action_mode`` the actions are
+            for; None: ``opspace_acc``.
+
+    Raises:
+        ValueError: if ``env`` is not a BallPaddle env.
     """
 
-    def __init__(self, params: JugglerParams = JugglerParams()) -> None:
+    def __init__(self, params: JugglerParams = JugglerParams(), env: Any = None) -> None:
         self.params = params
         self._center = np.array(HOME_PADDLE_TOP)
         self._scale = np.array(OPSPACE_ACC_SCALE)
+        self._env = None if env is None else getattr(env, "unwrapped", env)
+        if self._env is not None and not hasattr(self._env, "paddle_acceleration_action"):
+            raise ValueError("ScriptedJuggler acts only in mbrl/BallPaddle-v0, "
+                             f"not in {type(self._env).__name__}")
 
     def paddle_acceleration(self, obs: np.ndarray) -> np.ndarray:
         """The commanded paddle acceleration (m/s^2, world), before scaling and clipping.
@@ -121,7 +133,7 @@ class ScriptedJuggler:
         episode_start: np.ndarray | None = None,
         deterministic: bool = True,
     ) -> tuple[np.ndarray, Any]:
-        """SB3's ``predict``: normalised ``opspace_acc`` actions for one or a batch of observations.
+        """SB3's ``predict``: normalised actions (``opspace_acc``, or the env's mode) for one or a batch.
 
         Args:
             observation: ``(21,)`` or ``(n_envs, 21)`` observations.
@@ -133,7 +145,13 @@ class ScriptedJuggler:
             ``(actions (3,) or (n_envs, 3) float32 in [-1, 1], state)``.
         """
         acc = self.paddle_acceleration(observation)
-        return np.clip(acc / self._scale, -1.0, 1.0).astype(np.float32), state
+        if self._env is None:
+            return np.clip(acc / self._scale, -1.0, 1.0).astype(np.float32), state
+        obs = np.asarray(observation, dtype=np.float64)
+        if obs.ndim == 1:
+            return self._env.paddle_acceleration_action(obs, acc), state
+        act = self._env.paddle_acceleration_action
+        return np.stack([act(o, a) for o, a in zip(obs, acc, strict=True)]), state
 
 
 __all__ = ["JugglerParams", "ScriptedJuggler"]

@@ -25,7 +25,7 @@ from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckA
 from torch import nn
 
 import envs  # noqa: F401  - registers the mbrl/ env ids (the YAML files name them)
-from mbrl_agents.agents import ILQR, LQR, PETS, CEMOracle, ILQROracle, RandomAgent
+from mbrl_agents.agents import ILQR, LQR, PETS, CEMOracle, ILQROracle, RandomAgent, ScriptedOracle
 from mbrl_agents.agents.mbpo import MBPO
 from mbrl_agents.agents.pilco import PILCO
 from mbrl_agents.autoconfig import AUTO_ALGOS, auto_hyperparams
@@ -376,6 +376,7 @@ register_algo("td3", TD3, "td3.yml")
 register_algo("ppo", PPO, "ppo.yml")
 register_algo("ilqr-oracle", ILQROracle, "ilqr-oracle.yml")
 register_algo("cem-oracle", CEMOracle, "cem-oracle.yml")
+register_algo("scripted-oracle", ScriptedOracle)
 register_algo("random", RandomAgent)
 register_algo("lqr", LQR, "lqr.yml")
 register_algo("ilqr", ILQR, "ilqr.yml")

@@ -16,6 +16,7 @@ import envs  # noqa: F401  - registers mbrl/ ids
 from envs.ball_paddle import (
     ACTION_MODES,
     BALL_RADIUS,
+    FRAME_SKIP,
     GRAVITY,
     HOME_PADDLE_TOP,
     HOME_QPOS,
@@ -292,6 +293,40 @@ def test_scripted_controller_with_evaluate_policy() -> None:
     venv = make_vec_env(ENV_ID, n_envs=2, seed=10, env_kwargs={"action_mode": "opspace_acc"})
     rets, lens = evaluate_policy(ScriptedJuggler(), venv, n_eval_episodes=2, return_episode_rewards=True)
     assert lens == [500, 500] and min(rets) > 400
+
+
+@pytest.mark.parametrize("mode, tol", [("opspace_acc", 1e-3), ("joint_acc", 1e-2), ("torque", 3e-2)])
+def test_paddle_acceleration_action_realises_the_acceleration(mode: str, tol: float) -> None:
+    """The mode's action for a paddle acceleration gives that acceleration over the control step
+    (measured from the observed paddle velocities, not from the conversion): relative errors
+    measured 2e-4 (opspace_acc), 3e-3 (joint_acc: the joint acceleration is held while J turns),
+    1e-2 (torque: the torque is held)."""
+    env = gym.make(ENV_ID, action_mode=mode, acc_damping=2.0 if mode != "torque" else 0.0).unwrapped
+    obs, _ = env.reset(seed=0)
+    for xacc in ([5.0, -3.0, 8.0], [-10.0, 6.0, -5.0], [0.0, 0.0, 20.0]):
+        want = np.array(xacc)
+        action = env.paddle_acceleration_action(obs, want)
+        assert action.shape == (3,) and action.dtype == np.float32 and np.all(np.abs(action) < 1)
+        nobs, *_ = env.step(action)
+        realised = (nobs[12:15] - obs[12:15]) / (FRAME_SKIP * env.model.opt.timestep)
+        assert np.linalg.norm(realised - want) < tol * np.linalg.norm(want), (realised, want)
+        obs = nobs
+    with pytest.raises(ValueError, match="need obs"):
+        env.paddle_acceleration_action(obs[:20], want)
+    with pytest.raises(ValueError, match="non-finite"):
+        env.paddle_acceleration_action(obs, np.array([np.nan, 0.0, 0.0]))
+
+
+@pytest.mark.parametrize("mode", ["torque", "joint_acc"])
+def test_scripted_controller_juggles_in_every_mode_through_the_env(mode: str) -> None:
+    """Given the env, the juggler acts in its mode. Measured (seeds 0-2): 500 steps and 20 bounces
+    in each, returns 581-586 (torque) and 581-582 (joint_acc), as in ``opspace_acc``."""
+    env = gym.make(ENV_ID, action_mode=mode)
+    for seed in range(2):
+        length, bounces, ret = _episode(env, seed, ScriptedJuggler(env=env))
+        assert length == 500 and bounces >= 15 and ret > 400, (length, bounces, ret)
+    with pytest.raises(ValueError, match="only in mbrl/BallPaddle-v0"):
+        ScriptedJuggler(env=gym.make("Pendulum-v1"))
 
 
 @pytest.mark.parametrize("mode", ACTION_MODES)

@@ -72,6 +72,23 @@ def test_the_statistics_compare_the_env_set_most_algos_share() -> None:
     assert scored_tasks(one_seed, refs) == (["pets", "sac"], ["E", "F"])
 
 
+def test_the_algos_left_out_are_compared_again_on_the_envs_they_ran() -> None:
+    pytest.importorskip("rliable")
+    refs = {**REFS, "F": {"random": -100.0, "oracle": 0.0, "oracle_algo": "ilqr-oracle"}}
+    data = sweep() + [summary(a, s, [(100, -30.0)], env="F") for a in ("pets", "sac") for s in range(3)]
+    data += [summary("pilco", s, [(50, -1.0)]) for s in range(3)]  # pilco ran E only
+    assert scored_tasks(data, refs) == (["pets", "sac"], ["E", "F"])  # 4 pairs against 3
+    assert scored_tasks(data, refs, among=["pilco"]) == (["pets", "pilco", "sac"], ["E"])
+    markdown, out = score_statistics(data, refs, None, reps=100)
+    assert out["left_out"] == ["pilco"] and set(out["algos"]) == {"pets", "sac"}
+    assert out["also"]["envs"] == ["E"] and set(out["also"]["algos"]) == {"pets", "pilco", "sac"}
+    assert out["also"]["algos"]["pilco"]["iqm"]["point"] == pytest.approx(0.99)
+    assert markdown.index("Not in these statistics") < markdown.index("envs that pilco ran")
+    assert "| pilco | 0.99 [0.99, 0.99]" in markdown
+    alone = [s for s in data if s["algo"] != "pilco"]
+    assert "also" not in score_statistics(alone, refs, None, reps=100)[1]  # nobody left out
+
+
 def test_between_env_sets_of_equal_coverage_more_shared_seeds_win() -> None:
     refs = {"A": REFS["E"], "C": REFS["E"], "S": REFS["E"]}
     # {A, S}: pets and sac, 3 seeds; {C, S}: td3 and ppo, 2 seeds -- 4 pairs each, 2 algos, 2 envs

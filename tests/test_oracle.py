@@ -14,7 +14,7 @@ from stable_baselines3.common.monitor import Monitor
 import mbrl_agents  # noqa: F401  - registers mbrl/ envs
 from envs.gym_models import env_model
 from envs.pendulum_swingup import observation, state_from_observation
-from mbrl_agents.agents import CEMOracle, ILQROracle, RandomAgent
+from mbrl_agents.agents import CEMOracle, ILQROracle, RandomAgent, ScriptedOracle
 from mbrl_agents.training import TrainConfig, main, train
 
 
@@ -110,3 +110,17 @@ def test_train_cli_runs_oracles_with_zero_timesteps(capsys: pytest.CaptureFixtur
     assert summary["eval"][0]["timesteps"] == 0 and summary["final_return_mean"] < -1500
     assert main(["--algo", "ilqr-oracle", "--total-timesteps", "5", "--tensorboard-log", ""]) == 2
     assert "does not learn" in capsys.readouterr().err
+
+
+def test_scripted_oracle_juggles_in_the_env_s_mode_and_refuses_other_envs(tmp_path: Path) -> None:
+    """The ball-paddling reference through train.py's path (evaluate_policy on a VecEnv)."""
+    summary = train(TrainConfig(algo="scripted-oracle", env="mbrl/BallPaddle-v0@action_mode=joint_acc",
+                                total_timesteps=0, eval_episodes=2, tensorboard_log=None, verbose=0))
+    final = summary["eval"][-1]
+    assert final["lengths"] == [500, 500] and min(final["bounces"]) >= 15, final
+    assert summary["final_return_mean"] > 500  # measured 581-583 over seeds 0-2 (random: 0.7-3.8)
+    agent = ScriptedOracle("mbrl/BallPaddle-v0", seed=3)
+    agent.save(tmp_path / "scripted")
+    assert ScriptedOracle.load(tmp_path / "scripted", env="mbrl/BallPaddle-v0").seed == 3
+    with pytest.raises(ValueError, match="only in mbrl/BallPaddle-v0"):
+        ScriptedOracle("Pendulum-v1")

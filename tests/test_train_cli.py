@@ -38,6 +38,8 @@ SMOKE: dict[str, tuple[str, list[str]]] = {
     "cem-oracle": (SWING_UP, ["--total-timesteps", "0", "--hyperparams", "horizon=10", "population=20",
                               "num_elites=5", "iterations=1"]),
     "random": (SWING_UP, ["--total-timesteps", "0"]),
+    # the ball paddling's reference, in a mode other than the juggler's own
+    "scripted-oracle": ("mbrl/BallPaddle-v0@action_mode=joint_acc", ["--total-timesteps", "0"]),
     # LQR needs a quadratic reward: the LQ env
     "lqr": ("mbrl/LinearQuadratic-v0", ["--total-timesteps", "100", "--hyperparams", "learning_starts=40",
                                         "refit_every=50"]),
@@ -61,6 +63,10 @@ SMOKE: dict[str, tuple[str, list[str]]] = {
 }
 #: What an agent may add to the summary (``summary_extras``).
 EXTRA_SUMMARY_KEYS = {"pilco": {"pilco_cost_history", "pilco_searches"}}
+#: What an env's ``metadata["episode_metrics"]`` adds: the final evaluation's mean per metric.
+ENV_SUMMARY_KEYS = {"mbrl/BallPaddle-v0": {"final_bounces_mean"}}
+#: ... and each evaluation's per-episode counts and their mean.
+ENV_RECORD_KEYS = {"mbrl/BallPaddle-v0": {"bounces", "bounces_mean"}}
 #: The agents that fit a model inside ``learn``: their summaries add ``fit_wall_time_s``.
 MODEL_FITTING = {"ilqr", "lqr", "mbpo", "mbpo-auto", "pets", "pets-auto", "pilco"}
 
@@ -92,7 +98,8 @@ def test_smoke_run_writes_summary_and_tensorboard(algo: str, tmp_path: Path) -> 
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(summary_path.read_text())
     fitting = {"fit_wall_time_s"} if algo in MODEL_FITTING else set()
-    assert set(summary) == SUMMARY_KEYS | EXTRA_SUMMARY_KEYS.get(algo, set()) | fitting
+    env_keys = ENV_SUMMARY_KEYS.get(env_id.partition("@")[0], set())
+    assert set(summary) == SUMMARY_KEYS | EXTRA_SUMMARY_KEYS.get(algo, set()) | fitting | env_keys
     if fitting:  # the model fits' share of the training time (every smoke budget fits at least once)
         assert 0 < summary["fit_wall_time_s"] <= summary["wall_time_s"] - summary["eval_wall_time_s"]
     assert (summary["algo"], summary["env"], summary["seed"]) == (algo, env_id, 1)
@@ -101,11 +108,16 @@ def test_smoke_run_writes_summary_and_tensorboard(algo: str, tmp_path: Path) -> 
     assert summary["eval"], "no evaluation recorded"
     steps = [e["timesteps"] for e in summary["eval"]]
     assert steps == sorted(steps) and steps[-1] >= budget
+    record_keys = ENV_RECORD_KEYS.get(env_id.partition("@")[0], set())
     for record in summary["eval"]:
-        assert set(record) == {"timesteps", "return_mean", "return_std", "length_mean", "lengths", "wall_s"}
+        assert set(record) == {"timesteps", "return_mean", "return_std", "length_mean", "lengths",
+                               "wall_s"} | record_keys
         assert len(record["lengths"]) == 1 and record["length_mean"] == record["lengths"][0]
         assert record["wall_s"] > 0
-        assert -10_000 < record["return_mean"] <= 0  # both envs: 100-200 steps of a reward <= 0
+        if record_keys:  # the ball paddling's juggler: 500 steps, 20 bounces, return ~580
+            assert record["lengths"] == [500] and record["bounces"] == [20] and record["return_mean"] > 400
+        else:  # the other envs: 100-200 steps of a reward <= 0
+            assert -10_000 < record["return_mean"] <= 0
     assert summary["final_return_mean"] == summary["eval"][-1]["return_mean"]
     # the evaluations' time is the sum of theirs, a part of the run's
     assert summary["eval_wall_time_s"] == pytest.approx(sum(e["wall_s"] for e in summary["eval"]), abs=1e-3)

@@ -18,10 +18,10 @@ from mbrl_agents.agents.base import ModelBasedAlgorithm, PlannerPolicy, Planning
 from mbrl_agents.agents.ilqr_mpc import ILQR
 from mbrl_agents.agents.lqr import LQR
 from mbrl_agents.agents.mbpo import MBPO
-from mbrl_agents.agents.oracle import CEMOracle, ILQROracle, RandomAgent
+from mbrl_agents.agents.oracle import CEMOracle, ILQROracle, RandomAgent, ScriptedOracle
 from mbrl_agents.agents.pets import PETS
 from mbrl_agents.agents.pilco import PILCO
 
 __all__ = ["ILQR", "LQR", "MBPO", "PETS", "PILCO",
            "CEMOracle", "ILQROracle", "ModelBasedAlgorithm", "PlannerPolicy",
-           "PlanningError", "RandomAgent"]
+           "PlanningError", "RandomAgent", "ScriptedOracle"]

@@ -124,6 +124,35 @@ class RandomAgent(_NonLearningAgent):
         return np.stack([self._rng.uniform(space.low, space.high).astype(space.dtype) for _ in obs])
 
 
+class ScriptedOracle(_NonLearningAgent):
+    """The hand-written juggler of ``mbrl/BallPaddle-v0`` in the env's own action mode
+    (``--algo scripted-oracle``): the top of the normalised score on the ball-paddling env, where
+    no planner on the exact model juggles (the contacts are MuJoCo's, not a differentiable model).
+
+    It computes the paddle's acceleration from the observation alone
+    (:class:`envs.ball_paddle_scripted.ScriptedJuggler`) and turns it into the mode's action with
+    :meth:`envs.ball_paddle.BallPaddleEnv.paddle_acceleration_action`.
+
+    Args:
+        env: env id, env, or DummyVecEnv of ``mbrl/BallPaddle-v0`` (any action mode and reward).
+        seed, verbose, device, tensorboard_log: as in SB3 (the controller is deterministic).
+
+    Raises:
+        ValueError: for any other env.
+    """
+
+    def __init__(self, env: str | gym.Env | VecEnv, seed: int | None = 0, verbose: int = 0,
+                 device: str = "auto", tensorboard_log: str | None = None) -> None:
+        super().__init__(env, seed=seed, verbose=verbose, device=device, tensorboard_log=tensorboard_log)
+        from envs.ball_paddle_scripted import ScriptedJuggler
+
+        self.juggler = ScriptedJuggler(env=_first_env(self.env))
+
+    def _act(self, obs: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        actions, _ = self.juggler.predict(obs)
+        return np.asarray(actions, dtype=self.action_space.dtype)
+
+
 class _OracleMPC(_NonLearningAgent):
     """Receding-horizon planning on the env's exact world model, one batched MPC for all envs."""
 

@@ -13,7 +13,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -73,8 +73,8 @@ def pilco_cost_figure(summaries: Sequence[Mapping[str, Any]], folder: Path) -> P
     return path
 
 
-def scored_tasks(summaries: Sequence[Mapping[str, Any]],
-                 references: Mapping[str, Mapping[str, Any]]) -> tuple[list[str], list[str]]:
+def scored_tasks(summaries: Sequence[Mapping[str, Any]], references: Mapping[str, Mapping[str, Any]],
+                 among: Collection[str] | None = None) -> tuple[list[str], list[str]]:
     """The envs and the learning algos that the score statistics compare: ``(algos, envs)``.
 
     Stratified bootstraps need every algorithm on the same tasks. Among the env sets that some
@@ -86,6 +86,12 @@ def scored_tasks(summaries: Sequence[Mapping[str, Any]],
 
     Agents that do not learn (the oracles and the random agent: budget 0) are left out; they define
     the score.
+
+    Args:
+        summaries: the sweep's runs.
+        references: the envs' score references.
+        among: only the env sets of these algos are candidates (None: of every learning algo):
+            the statistics of the algos a first comparison left out, on the envs they ran.
     """
     grouped = group(summaries)
     learning = sorted({a for (a, _), runs in grouped.items() if any(r["total_timesteps"] > 0 for r in runs)})
@@ -93,7 +99,7 @@ def scored_tasks(summaries: Sequence[Mapping[str, Any]],
     ran = {a: frozenset(e for (b, e), rs in grouped.items() if b == a and e in references
                         and len({r["seed"] for r in rs}) >= 2) for a in learning}
     best: tuple[tuple[int, int, int, int, tuple[str, ...]], list[str], list[str]] | None = None
-    for envs in {s for s in ran.values() if s}:
+    for envs in {s for a, s in ran.items() if s and (among is None or a in among)}:
         algos = [a for a in learning if envs <= ran[a]]
         seeds = len(_shared_seeds(grouped, algos, sorted(envs)))
         key = (len(envs) * len(algos), len(algos), len(envs), seeds, tuple(sorted(envs)))
@@ -108,11 +114,12 @@ def _shared_seeds(grouped: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]]
 
 
 def normalised_final_scores(
-    summaries: Sequence[Mapping[str, Any]], references: Mapping[str, Mapping[str, Any]]
+    summaries: Sequence[Mapping[str, Any]], references: Mapping[str, Mapping[str, Any]],
+    among: Collection[str] | None = None,
 ) -> tuple[dict[str, np.ndarray], list[str]]:
-    """Final scores ``{algo: (runs, tasks)}`` over the envs of :func:`scored_tasks`, for its algos,
-    with the seeds all of those share; and those envs."""
-    algos, envs = scored_tasks(summaries, references)
+    """Final scores ``{algo: (runs, tasks)}`` over the envs of :func:`scored_tasks` (with
+    ``among``), for its algos, with the seeds all of those share; and those envs."""
+    algos, envs = scored_tasks(summaries, references, among)
     if not algos:
         return {}, []
     grouped = group(summaries)
@@ -187,6 +194,40 @@ def _cell(iv: Any) -> str:
     return f"{iv.point:.2f} [{iv.low:.2f}, {iv.high:.2f}]"
 
 
+def _score_tables(summaries: Sequence[Mapping[str, Any]], scores: Mapping[str, np.ndarray],
+                  envs: Sequence[str], results: Mapping[str, Any], reps: int,
+                  seed: int) -> tuple[list[str], dict[str, Any], Any]:
+    """The aggregate table and the probability of improvement over SAC, as Markdown lines and data."""
+    from mbrl_agents.comparison import stats
+
+    runs = next(iter(scores.values())).shape[0]
+    lines = [f"\nNormalised final score over {runs} seeds x {len(envs)} env(s) "
+             f"({', '.join(f'`{e}`' for e in envs)}), stratified bootstrap 95 % intervals "
+             f"({reps} resamples):\n",
+             "| algo | IQM | mean | median | optimality gap |", "|---|---|---|---|---|"]
+    data: dict[str, Any] = {"envs": list(envs), "runs": runs,
+                            "seeds": _shared_seeds(group(summaries), list(scores), envs), "reps": reps,
+                            "seed": seed, "algos": {}}
+    for algo, res in results.items():
+        cells = []
+        data["algos"][algo] = {}
+        for metric in ("iqm", "mean", "median", "optimality_gap"):
+            iv = getattr(res, metric)
+            cells.append(_cell(iv))
+            data["algos"][algo][metric] = asdict(iv)
+        lines.append(f"| {algo} | " + " | ".join(cells) + " |")
+    pairs = [(a, "sac") for a in scores if a not in MODEL_FREE] if "sac" in scores else []
+    improvement = (stats.pairwise_probability_of_improvement(dict(scores), pairs, reps=reps, seed=seed)
+                   if pairs else {})
+    if improvement:
+        lines += ["\nProbability of improvement over SAC, `P(X > sac)`: that a run of X scores above a run "
+                  "of SAC on an env drawn from these (0.5: neither is better; 95 % intervals):\n",
+                  "| X | P(X > sac) |", "|---|---|"]
+        lines += [f"| {x} | {_cell(iv)} |" for (x, _), iv in improvement.items()]
+        data["probability_of_improvement_over_sac"] = {x: asdict(iv) for (x, _), iv in improvement.items()}
+    return lines, data, improvement
+
+
 def score_statistics(summaries: Sequence[Mapping[str, Any]], references: Mapping[str, Mapping[str, Any]],
                      folder: Path | None = None, reps: int = 2000,
                      seed: int = 0) -> tuple[str, dict[str, Any]]:
@@ -215,38 +256,24 @@ def score_statistics(summaries: Sequence[Mapping[str, Any]], references: Mapping
         results = stats.aggregate(scores, reps=reps, seed=seed)
     except ImportError:
         return '\nScore statistics need the `compare` extra: `pip install -e ".[compare]"`.\n', {}
-    runs = next(iter(scores.values())).shape[0]
     grouped = group(summaries)
     seeds = _shared_seeds(grouped, list(scores), envs)
     left_out = sorted({a for (a, _), rs in grouped.items() if any(r["total_timesteps"] > 0 for r in rs)}
                       - set(scores))
-    lines = [f"\nNormalised final score over {runs} seeds x {len(envs)} env(s) "
-             f"({', '.join(f'`{e}`' for e in envs)}), stratified bootstrap 95 % intervals "
-             f"({reps} resamples):\n",
-             "| algo | IQM | mean | median | optimality gap |", "|---|---|---|---|---|"]
-    data: dict[str, Any] = {"envs": envs, "runs": runs, "seeds": seeds, "reps": reps, "seed": seed,
-                            "algos": {}}
-    for algo, res in results.items():
-        cells = []
-        data["algos"][algo] = {}
-        for metric in ("iqm", "mean", "median", "optimality_gap"):
-            iv = getattr(res, metric)
-            cells.append(_cell(iv))
-            data["algos"][algo][metric] = asdict(iv)
-        lines.append(f"| {algo} | " + " | ".join(cells) + " |")
+    lines, data, improvement = _score_tables(summaries, scores, envs, results, reps, seed)
+    also: list[str] = []
     if left_out:
         lines.append("\nNot in these statistics (they did not run all of these envs): "
                      f"{', '.join(left_out)}.")
         data["left_out"] = left_out
-    pairs = [(a, "sac") for a in scores if a not in MODEL_FREE] if "sac" in scores else []
-    improvement = (stats.pairwise_probability_of_improvement(scores, pairs, reps=reps, seed=seed)
-                   if pairs else {})
-    if improvement:
-        lines += ["\nProbability of improvement over SAC, `P(X > sac)`: that a run of X scores above a run "
-                  "of SAC on an env drawn from these (0.5: neither is better; 95 % intervals):\n",
-                  "| X | P(X > sac) |", "|---|---|"]
-        lines += [f"| {x} | {_cell(iv)} |" for (x, _), iv in improvement.items()]
-        data["probability_of_improvement_over_sac"] = {x: asdict(iv) for (x, _), iv in improvement.items()}
+        # the algos left out, compared on the env set they ran (with every algo that ran it too)
+        others, other_envs = normalised_final_scores(summaries, references, among=left_out)
+        if others and set(others) & set(left_out) and next(iter(others.values())).shape[0] >= 2:
+            more, more_data, _ = _score_tables(summaries, others, other_envs,
+                                               stats.aggregate(others, reps=reps, seed=seed), reps, seed)
+            also = [f"\nThe same statistics on the envs that {', '.join(a for a in left_out if a in others)} "
+                    "ran (the figures above are the first comparison's):", *more]
+            data["also"] = more_data
     curves: dict[str, tuple[np.ndarray, Any]] = {}
     for algo in scores:
         steps, per_checkpoint = checkpoint_scores(summaries, references, algo, envs, seeds)
@@ -269,7 +296,7 @@ def score_statistics(summaries: Sequence[Mapping[str, Any]], references: Mapping
         if curves:
             plot_sample_efficiency(curves, folder / "sample_efficiency.png")
             lines.append("\n![IQM normalised score against env steps](sample_efficiency.png)")
-    return "\n".join(lines) + "\n", data
+    return "\n".join(lines + also) + "\n", data
 
 
 __all__ = ["checkpoint_scores", "env_figures", "normalised_final_scores", "pilco_cost_figure",
