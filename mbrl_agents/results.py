@@ -195,6 +195,29 @@ def speedups(summaries: Sequence[Mapping[str, Any]], thresholds: Mapping[str, fl
     return out
 
 
+def speedup_lower_bounds(summaries: Sequence[Mapping[str, Any]], thresholds: Mapping[str, float]
+                         ) -> dict[tuple[str, str], float]:
+    """Per (algo, env) that reached the env's threshold where no model-free agent did: a lower bound
+    on the speed-up, the smallest model-free budget on the env over the agent's median steps.
+
+    A model-free agent whose median never crossed the threshold would have needed more than its
+    budget, so the best of them more than the smallest budget; pairs with a :func:`speedups`
+    factor, without a threshold or without model-free runs are absent.
+    """
+    grouped = group(summaries)
+    out: dict[tuple[str, str], float] = {}
+    for (algo, env), runs in grouped.items():
+        thr = thresholds.get(env)
+        free = [r for (a, e), r in grouped.items() if e == env and a in MODEL_FREE]
+        if thr is None or not free or any(np.isfinite(steps_to_threshold(r, thr)) for r in free):
+            continue
+        mine = steps_to_threshold(runs, thr)
+        if np.isfinite(mine) and mine > 0:
+            budget = min(max(int(x["total_timesteps"]) for x in r) for r in free)
+            out[(algo, env)] = budget / mine
+    return out
+
+
 def markdown_table(
     summaries: Sequence[Mapping[str, Any]], thresholds: Mapping[str, float] | None = None
 ) -> str:
@@ -209,6 +232,7 @@ def markdown_table(
     """
     thresholds = dict(thresholds or {})
     speed = speedups(summaries, thresholds)
+    bounds = speedup_lower_bounds(summaries, thresholds)
     lines = [
         "| algo | env | seeds | steps | final return, median (min … max) | "
         "first step ≥ threshold, per seed | speed-up in steps vs best model-free | wall time / run |",
@@ -224,6 +248,8 @@ def markdown_table(
         wall = np.median([r["wall_time_s"] for r in runs])
         factor = speed[(algo, env)]
         speed_up = "–" if factor is None else f"{factor:.1f}×"
+        if (algo, env) in bounds:  # no model-free agent got there within its budget
+            speed_up = f"> {bounds[(algo, env)]:.1f}×"
         lines.append(
             f"| {algo} | `{env}` | {', '.join(str(r['seed']) for r in runs)} | "
             f"{', '.join(f'{s:,}' for s in steps)} | {np.median(finals):.1f} ({finals.min():.1f} … "

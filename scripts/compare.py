@@ -51,6 +51,7 @@ from mbrl_agents.results import (  # noqa: E402
     plot_curves,
     replace_between_markers,
     score_references,
+    speedup_lower_bounds,
     variant_table,
 )
 
@@ -159,6 +160,9 @@ def report(args: argparse.Namespace) -> int:
         table += ("\nThresholds: " + ", ".join(f"`{e}` {limits[e]:.1f} = normalised score {SCORE_THRESHOLD}"
                                                  for e in scored)
                   + " (`results/oracle/normalisation.json`); `Pendulum-v1` -200.\n")
+    if speedup_lower_bounds(summaries, limits):
+        table += ("\nA speed-up `> N×`: no model-free agent reached the threshold within its budget; N is "
+                  "the smallest model-free budget on the env over the agent's median steps to it.\n")
     criteria = success_criteria({str(s["env"]).partition("@")[0] for s in summaries})
     for env_id, (criterion, metric) in criteria.items():
         table += (f"\nThe variants of `{env_id}` side by side (an env's `metadata[\"episode_success\"]`; "

@@ -15,7 +15,7 @@ from mbrl_agents.comparison.report import (
     score_statistics,
     scored_tasks,
 )
-from mbrl_agents.results import markdown_table, speedups, steps_to_threshold
+from mbrl_agents.results import markdown_table, speedup_lower_bounds, speedups, steps_to_threshold
 
 REFS = {"E": {"random": -100.0, "oracle": 0.0, "oracle_algo": "ilqr-oracle"}}
 
@@ -46,6 +46,23 @@ def test_speed_up_is_the_best_model_free_median_over_the_agent_s() -> None:
     assert speedups(data, {})[("pets", "E")] is None  # no threshold
     table = markdown_table(data, {"E": -15.0})
     assert "speed-up in steps vs best model-free" in table and "| 20.0× |" in table
+
+
+def test_where_no_model_free_agent_reaches_the_threshold_the_speed_up_is_a_lower_bound() -> None:
+    data = sweep() + [summary("td3", s, [(1000, -60.0), (6000, -40.0)]) for s in range(3)]
+    # at -4.5: sac (best -5) and td3 (best -40) never get there, pets neither (-8), mbpo at 500
+    data += [summary("mbpo", s, [(200, -30.0), (500, -4.0)]) for s in range(3)]
+    bounds = speedup_lower_bounds(data, {"E": -4.5})
+    # the smallest model-free budget is td3's 6,000 (sac: 8,000), over mbpo's median 500 steps
+    assert bounds == {("mbpo", "E"): pytest.approx(12.0)}
+    assert speedups(data, {"E": -4.5})[("mbpo", "E")] is None
+    assert "| > 12.0× |" in markdown_table(data, {"E": -4.5})
+    assert speedup_lower_bounds(data, {"E": -15.0}) == {}  # sac reaches -15: a real factor instead
+    assert speedup_lower_bounds(data, {}) == {}
+    two_of_three = [s for s in data if s["algo"] != "mbpo"] + [
+        summary("mbpo", 0, [(500, -4.0)]), summary("mbpo", 1, [(500, -40.0)]),
+        summary("mbpo", 2, [(700, -4.0)])]
+    assert speedup_lower_bounds(two_of_three, {"E": -4.5})[("mbpo", "E")] == pytest.approx(6000 / 700)
 
 
 def test_normalised_scores_use_the_shared_seeds_and_leave_the_references_out() -> None:

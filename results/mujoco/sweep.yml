@@ -8,7 +8,7 @@
 algos: [pets, mbpo, pets-auto, sac, td3, ppo]
 envs: [InvertedDoublePendulum-v5, Reacher-v5, Pusher-v5, HalfCheetah-v5]
 seeds: [0, 1, 2]
-extra_seeds: {ppo: [3, 4]}  # PPO's runs take minutes: 5 seeds
+extra_seeds: {ppo: [3, 4], sac: [3, 4]}  # PPO's runs take minutes, SAC's 15-25: 5 seeds
 total_timesteps: 50000
 budgets:
   pets: {InvertedDoublePendulum-v5: 5000, Reacher-v5: 5000, Pusher-v5: 10000, HalfCheetah-v5: 10000}
