@@ -435,8 +435,11 @@ class BallPaddleEnv(MujocoEnv):
         self._robot_model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
         self._robot_model.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_INVDISCRETE)
         self._robot_data = mujoco.MjData(self._robot_model)
-        self._robot_site = mujoco.mj_name2id(self._robot_model, mujoco.mjtObj.mjOBJ_SITE, "paddle_top")
-        self._robot_paddle_body = mujoco.mj_name2id(self._robot_model, mujoco.mjtObj.mjOBJ_BODY, "quill")
+        rm = self._robot_model
+        #: the robot-only model's paddle site and body, and work buffers for :meth:`_jacobians`
+        self._robot_kin = (mujoco.mj_name2id(rm, mujoco.mjtObj.mjOBJ_SITE, "paddle_top"),
+                           mujoco.mj_name2id(rm, mujoco.mjtObj.mjOBJ_BODY, "quill"),
+                           np.zeros((3, rm.nv)), np.zeros((3, rm.nv)), np.zeros((rm.nv, rm.nv)))
         # implicit damping h D for the discrete-time correction of the operational-space law
         self._hdamping = np.diag(self._h * m.dof_damping[:3])
         self._eps_eye = self.opspace_eps * np.eye(3)
@@ -606,8 +609,8 @@ class BallPaddleEnv(MujocoEnv):
             robot: evaluate on the robot-only model's data (the arm's dofs are its only dofs;
                 see :meth:`paddle_acceleration_action`) instead of the simulation's.
         """
-        m, d = (self._robot_model, self._robot_data) if robot else (self.model, self.data)
-        jacp, jdot, mfull = self._jacobians(m, d)
+        d = self._robot_data if robot else self.data
+        jacp, jdot, mfull = self._jacobians(robot)
         J = jacp[:, :3]
         qd = d.qvel[0:3]
         m_inv = _inv3(mfull[:3, :3] + self._hdamping)
@@ -615,13 +618,15 @@ class BallPaddleEnv(MujocoEnv):
         f = lam @ (xacc - jdot[:, :3] @ qd)
         return J.T @ f + d.qfrc_bias[0:3] - d.qfrc_passive[0:3]
 
-    def _jacobians(self, m: mujoco.MjModel, d: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The paddle top's Jacobian, its time derivative and the mass matrix, in ``m``'s dofs."""
-        if m is self.model:
-            jacp, jdot, mfull, site, body = self._jacp, self._jdot, self._mfull, self._site, self._paddle_body
+    def _jacobians(self, robot: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The paddle top's Jacobian, its time derivative and the mass matrix at the current state of
+        the simulation's data, or of the robot-only model's (``robot``), in that model's dofs."""
+        if robot:
+            m, d = self._robot_model, self._robot_data
+            site, body, jacp, jdot, mfull = self._robot_kin
         else:
-            jacp, jdot, mfull = np.zeros((3, m.nv)), np.zeros((3, m.nv)), np.zeros((m.nv, m.nv))
-            site, body = self._robot_site, self._robot_paddle_body
+            m, d = self.model, self.data
+            site, body, jacp, jdot, mfull = self._site, self._paddle_body, self._jacp, self._jdot, self._mfull
         mujoco.mj_jacSite(m, d, jacp, None, site)
         mujoco.mj_jacDot(m, d, jdot, None, d.site_xpos[site], body)
         mujoco.mj_fullM(m, d, mfull)
@@ -660,7 +665,7 @@ class BallPaddleEnv(MujocoEnv):
         qd = d.qvel[0:3]
         if self.action_mode == "torque":
             return np.clip(self._opspace_torque(acc, robot=True) / self._gear, -1.0, 1.0).astype(np.float32)
-        jacp, jdot, _ = self._jacobians(m, d)
+        jacp, jdot, _ = self._jacobians(robot=True)
         if self.action_mode == "joint_acc":
             want, vel = np.linalg.solve(jacp[:, :3], acc - jdot[:, :3] @ qd), qd
         else:

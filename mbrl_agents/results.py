@@ -186,9 +186,7 @@ def speedups(summaries: Sequence[Mapping[str, Any]], thresholds: Mapping[str, fl
     out: dict[tuple[str, str], float | None] = {}
     for (algo, env), runs in grouped.items():
         thr = thresholds.get(env)
-        baselines = [steps_to_threshold(r, thr) for (a, e), r in grouped.items()
-                     if e == env and a in MODEL_FREE] if thr is not None else []
-        best = min(baselines, default=np.inf)
+        best = min((steps for steps, _ in _model_free_steps(grouped, env, thr)), default=np.inf)
         mine = steps_to_threshold(runs, thr) if thr is not None else np.inf
         reached = np.isfinite(best) and np.isfinite(mine) and mine > 0  # 0: an agent that does not learn
         out[(algo, env)] = float(best / mine) if reached else None
@@ -208,14 +206,23 @@ def speedup_lower_bounds(summaries: Sequence[Mapping[str, Any]], thresholds: Map
     out: dict[tuple[str, str], float] = {}
     for (algo, env), runs in grouped.items():
         thr = thresholds.get(env)
-        free = [r for (a, e), r in grouped.items() if e == env and a in MODEL_FREE]
-        if thr is None or not free or any(np.isfinite(steps_to_threshold(r, thr)) for r in free):
+        free = _model_free_steps(grouped, env, thr)
+        if thr is None or not free or any(np.isfinite(steps) for steps, _ in free):
             continue
         mine = steps_to_threshold(runs, thr)
         if np.isfinite(mine) and mine > 0:
-            budget = min(max(int(x["total_timesteps"]) for x in r) for r in free)
-            out[(algo, env)] = budget / mine
+            out[(algo, env)] = min(budget for _, budget in free) / mine
     return out
+
+
+def _model_free_steps(grouped: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]], env: str,
+                      threshold: float | None) -> list[tuple[float, int]]:
+    """``(median steps to the threshold, largest budget)`` of each model-free agent on ``env``
+    (none without a threshold)."""
+    if threshold is None:
+        return []
+    return [(steps_to_threshold(r, threshold), max(int(x["total_timesteps"]) for x in r))
+            for (a, e), r in grouped.items() if e == env and a in MODEL_FREE]
 
 
 def markdown_table(
