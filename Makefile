@@ -9,7 +9,7 @@ export OMP_NUM_THREADS ?= 1
 export OPENBLAS_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 
-.PHONY: install train test test-slow lint bench headline report clean
+.PHONY: install train test test-slow lint bench headline headline-status report clean
 
 install: $(STAMP)
 
@@ -41,13 +41,20 @@ bench: $(STAMP)
 
 # The headline sweep: every results folder's sweep.yml, run into that folder (finished runs are
 # skipped, killed ones resume from their checkpoints: run it again after an interruption), then
-# the report. JOBS runs at a time (one core each). The full sweep is days of CPU time on 2 cores.
+# the report. JOBS runs at a time (one core each). What is missing, and its time: make headline-status.
 SWEEPS := $(wildcard results/*/sweep.yml)
 JOBS ?= 2
 headline: $(STAMP)
 	@status=0; for f in $(SWEEPS); do \
 		$(PY) scripts/compare.py run --config $$f --out $$(dirname $$f) --jobs $(JOBS) || status=1; \
 	done; $(MAKE) report; exit $$status
+
+# Where the headline sweep stands: every folder's runs that are not done (running, stopped with a
+# checkpoint to resume from, pending) and the training time they still need. Reads only.
+headline-status: $(STAMP)
+	@for f in $(SWEEPS); do echo "== $$(dirname $$f)"; \
+		$(PY) scripts/compare.py status --brief --config $$f --out $$(dirname $$f) || exit 1; echo; \
+	done
 
 # The README's headline: one table, the score statistics and one figure per env, from the JSON
 # summaries of every results folder with a sweep.yml but the references' (results/headline, and

@@ -12,6 +12,8 @@ Usage:
 
     # a sweep file (algos, envs, seeds, budgets per pair, evaluation), on Ray
     python scripts/compare.py run --config sweep.yml --out results/sweep --backend ray
+    # where it stands: done, running, stopped (resumable) and pending runs, the time left
+    python scripts/compare.py status --config sweep.yml --out results/sweep --brief
 
 The sweep itself is :mod:`mbrl_agents.comparison.sweep`: bad algos, envs and budgets, and a
 results folder that holds a run with other settings, are refused before anything runs. A run whose
@@ -42,7 +44,16 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from mbrl_agents.comparison.report import env_figures, pilco_cost_figure, score_statistics  # noqa: E402
-from mbrl_agents.comparison.sweep import BACKENDS, BUSY, SweepConfig, SweepError, run_sweep  # noqa: E402
+from mbrl_agents.comparison.sweep import (  # noqa: E402
+    BACKENDS,
+    BUSY,
+    STATES,
+    SweepConfig,
+    SweepError,
+    remaining_seconds,
+    run_sweep,
+    sweep_status,
+)
 from mbrl_agents.results import (  # noqa: E402
     csv_rows,
     keep_history,
@@ -103,20 +114,61 @@ def success_criteria(env_ids: set[str]) -> dict[str, tuple[dict[str, float], str
     return out
 
 
-def run(args: argparse.Namespace) -> int:
+def sweep_config(args: argparse.Namespace) -> SweepConfig | None:
+    """The sweep of ``run`` / ``status``: ``--config``'s file or the flags; None (after an error
+    line) when both or neither are given."""
     if args.config:
         if args.algos or args.envs:
             print("compare.py: error: give either --config or --algos/--envs", file=sys.stderr)
-            return 2
-        config = SweepConfig.from_yaml(args.config)
-    else:
-        if not args.algos or not args.envs:
-            print("compare.py: error: --algos and --envs are required without --config", file=sys.stderr)
-            return 2
-        config = SweepConfig(algos=tuple(args.algos), envs=tuple(args.envs), seeds=tuple(args.seeds),
-                             total_timesteps=args.total_timesteps, eval_freq=args.eval_freq,
-                             eval_episodes=args.eval_episodes)
+            return None
+        return SweepConfig.from_yaml(args.config)
+    if not args.algos or not args.envs:
+        print("compare.py: error: --algos and --envs are required without --config", file=sys.stderr)
+        return None
+    return SweepConfig(algos=tuple(args.algos), envs=tuple(args.envs), seeds=tuple(args.seeds),
+                       total_timesteps=args.total_timesteps, eval_freq=args.eval_freq,
+                       eval_episodes=args.eval_episodes)
+
+
+def status(args: argparse.Namespace) -> int:
+    """Prints where every run of the sweep stands in ``--out`` and the time the rest needs."""
     try:
+        config = sweep_config(args)
+        if config is None:
+            return 2
+        statuses = sweep_status(config, args.out)
+    except SweepError as err:
+        print(f"compare.py: error: {err}", file=sys.stderr)
+        return 2
+    shown = [st for st in statuses if not (args.brief and st.state == "done")]
+    width = max((len(st.run.name) for st in shown), default=0)
+    if shown:
+        print(f"{'run':<{width}}  {'state':<8} {'env steps':>17}  {'final return':>12}  {'wall':>7}  detail")
+    for st in shown:
+        steps = f"{st.steps:,} / {st.run.total_timesteps:,}"
+        final = f"{st.summary['final_return_mean']:.1f}" if st.summary else "–"
+        wall = f"{st.summary['wall_time_s']:.0f} s" if st.summary and "wall_time_s" in st.summary else "–"
+        print(f"{st.run.name:<{width}}  {st.state:<8} {steps:>17}  {final:>12}  {wall:>7}  {st.detail[:80]}")
+    counts = {state: sum(st.state == state for st in statuses) for state in STATES}
+    seconds, unestimated = remaining_seconds(statuses)
+    tally = ", ".join(f"{n} {state}" for state, n in counts.items())
+    print(("\n" if shown else "") + f"{len(statuses)} runs: {tally}")
+    if counts["done"] < len(statuses):
+        left = f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
+        skipped = f"; not counted: {len(unestimated)} run(s) of pairs with none finished" * bool(unestimated)
+        print(f"left: about {left} of training (one process each; at the pace of the "
+              f"pair's finished runs, with whatever ran beside them){skipped}")
+    if counts["stopped"]:
+        print("stopped runs continue from their checkpoints with the same `compare.py run`; a failed "
+              "one's log (OUT/<run>.log) says why")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        config = sweep_config(args)
+        if config is None:
+            return 2
         codes = run_sweep(config, args.out, backend=args.backend, jobs=args.jobs, address=args.address,
                           num_cpus=args.num_cpus, num_gpus=args.num_gpus, force=args.force,
                           tensorboard_log=args.tensorboard_log)
@@ -208,17 +260,22 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="train algos x envs x seeds, then report")
-    r.add_argument("--config", default=None, help="a sweep YAML (SweepConfig's fields) instead of the flags")
-    r.add_argument("--algos", nargs="+", default=None)
-    r.add_argument("--envs", nargs="+", default=None,
-                   help="env ids, or ID@key=value,... with constructor arguments (e.g. "
-                   "mbrl/BallPaddle-v0@action_mode=joint_acc)")
-    r.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    r.add_argument("--total-timesteps", type=int, default=None,
-                   help="budget of every pair (default: the tuned n_timesteps of each algo's YAML)")
-    r.add_argument("--eval-freq", type=int, default=500)
-    r.add_argument("--eval-episodes", type=int, default=5)
-    r.add_argument("--out", required=True)
+    t = sub.add_parser("status", help="where each run of a sweep stands (done, running, stopped, pending) "
+                       "and the training time left; changes nothing")
+    t.add_argument("--brief", action="store_true", help="list only the runs not done yet")
+    for q in (r, t):
+        q.add_argument("--config", default=None,
+                       help="a sweep YAML (SweepConfig's fields) instead of the flags")
+        q.add_argument("--algos", nargs="+", default=None)
+        q.add_argument("--envs", nargs="+", default=None,
+                       help="env ids, or ID@key=value,... with constructor arguments (e.g. "
+                       "mbrl/BallPaddle-v0@action_mode=joint_acc)")
+        q.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+        q.add_argument("--total-timesteps", type=int, default=None,
+                       help="budget of every pair (default: the tuned n_timesteps of each algo's YAML)")
+        q.add_argument("--eval-freq", type=int, default=500)
+        q.add_argument("--eval-episodes", type=int, default=5)
+        q.add_argument("--out", required=True)
     r.add_argument("--tensorboard-log", default=None, help="TensorBoard root (default: OUT/tb)")
     r.add_argument("--backend", choices=BACKENDS, default="local")
     r.add_argument("--jobs", type=int, default=2, help="local backend: runs in parallel (one core each)")
@@ -233,7 +290,7 @@ def main() -> int:
     s.add_argument("--out", default=None, help="where a combined report of several folders goes")
     s.add_argument("--readme", default=str(ROOT / "README.md"))
     args = p.parse_args()
-    return run(args) if args.cmd == "run" else report(args)
+    return {"run": run, "status": status, "report": report}[args.cmd](args)
 
 
 if __name__ == "__main__":

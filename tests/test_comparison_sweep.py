@@ -190,3 +190,58 @@ def test_a_run_that_another_live_sweep_process_holds_is_skipped_and_a_stale_lock
     # a lock of another host cannot be checked from here: it is left alone
     held.write_text("some-other-host 1\n")
     assert not acquire_lock(held)
+
+
+def test_status_tells_done_running_stopped_and_pending_runs_and_the_time_left(tmp_path: Path) -> None:
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from mbrl_agents.comparison.sweep import STATES, checkpoint_steps, remaining_seconds, sweep_status
+
+    cfg = SweepConfig(algos=("sac",), envs=("Pendulum-v1",), seeds=(0, 1, 2, 3), total_timesteps=1000,
+                      eval_freq=0, eval_episodes=1)
+    done, running, stopped, pending_run = cfg.runs()
+    tmp_path.mkdir(exist_ok=True)
+    done.summary_path(tmp_path).write_text(json.dumps(
+        {"total_timesteps": 1000, "wall_time_s": 100.0, "final_return_mean": -150.0, "eval": []}))
+    for run, steps in ((running, 400), (stopped, 300)):
+        run.checkpoint_dir(tmp_path).mkdir(parents=True)
+        (run.checkpoint_dir(tmp_path) / "state.json").write_text(json.dumps({"num_timesteps": steps}))
+    running.lock_path(tmp_path).write_text(f"{socket.gethostname()} {os.getpid()}\n")  # a live holder
+    running.log_path(tmp_path).write_text("resumed from ... at 400 steps\n"
+                                          "episode    3 @     600 steps: return -1200.0 (200 steps)\n")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    stopped.lock_path(tmp_path).write_text(f"{socket.gethostname()} {dead}\n")  # killed with its sweep
+    stopped.log_path(tmp_path).write_text("episode    1 @     200 steps: ...\nValueError: boom\n\n")
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+
+    statuses = sweep_status(cfg, tmp_path)
+    assert [(st.run.name, st.state, st.steps) for st in statuses] == [
+        (done.name, "done", 1000), (running.name, "running", 600), (stopped.name, "stopped", 300),
+        (pending_run.name, "pending", 0)]
+    assert statuses[1].detail == f"pid {os.getpid()} on {socket.gethostname()}"
+    assert statuses[2].detail == "ValueError: boom"
+    assert checkpoint_steps(pending_run, tmp_path) is None
+    # 0.1 s per step from the finished run: 400 + 700 + 1000 steps left
+    seconds, unestimated = remaining_seconds(statuses)
+    assert seconds == pytest.approx(0.1 * 2100) and unestimated == []
+    # a pair without a finished run is named, not guessed
+    other = SweepConfig(algos=("td3",), envs=("Pendulum-v1",), seeds=(0,), total_timesteps=1000,
+                        eval_freq=0, eval_episodes=1)
+    assert remaining_seconds(sweep_status(other, tmp_path))[1][0].run.name == "td3_Pendulum-v1_s0"
+
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, str(root / "scripts" / "compare.py"), "status", "--algos", "sac", "--envs",
+           "Pendulum-v1", "--seeds", "0", "1", "2", "3", "--total-timesteps", "1000", "--eval-freq", "0",
+           "--eval-episodes", "1", "--out", str(tmp_path)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    assert "4 runs: " + ", ".join(f"1 {s}" for s in STATES) in out
+    assert "left: about 4 min of training" in out and "ValueError: boom" in out and done.name in out
+    brief = subprocess.run(cmd + ["--brief"], capture_output=True, text=True, check=True).stdout
+    assert done.name not in brief and pending_run.name in brief
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # reads only
+    bad = subprocess.run(cmd[:4] + ["nope"] + cmd[5:], capture_output=True, text=True)
+    assert bad.returncode == 2 and "unknown algo 'nope'" in bad.stderr

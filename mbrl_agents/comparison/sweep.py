@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -394,6 +396,108 @@ def _run_process(command: list[str], log: Path, extra_env: Mapping[str, str] | N
     return rc
 
 
+#: What :func:`sweep_status` says of a run.
+STATES = ("done", "running", "stopped", "pending")
+#: A progress line of a run's log (``episode 7 @ 7000 steps: ...``, ``eval @ 7500 steps: ...``).
+_PROGRESS = re.compile(r"@\s*(\d+) steps")
+#: Bytes read from the end of a run's log for its progress.
+_LOG_TAIL = 8192
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """Where one run of a sweep stands (:func:`sweep_status`)."""
+
+    run: RunSpec
+    """The run."""
+    state: str
+    """One of :data:`STATES`: ``done`` (its summary exists), ``running`` (a live process holds its
+    lock), ``stopped`` (started, ended without a summary: killed, or failed -- ``detail`` has its
+    log's last line), ``pending`` (never started)."""
+    steps: int
+    """Env steps reached: the budget when done; the log's latest progress line or the checkpoint's
+    step when running; the step a rerun resumes from (its checkpoint's, else 0) when stopped."""
+    summary: Mapping[str, Any] | None = None
+    """The JSON summary when done."""
+    detail: str = ""
+    """The lock's holder (``pid <pid> on <host>``) when running; the log's last line when stopped."""
+
+
+def checkpoint_steps(run: RunSpec, out: Path) -> int | None:
+    """The env step of the run's resumable checkpoint, or None without one (read from its
+    ``state.json`` without loading the agent, see :mod:`mbrl_agents.checkpoint`)."""
+    try:
+        return int(json.loads((run.checkpoint_dir(out) / "state.json").read_text())["num_timesteps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _log_tail(log: Path) -> list[str]:
+    """The last lines of a run's log (none without one)."""
+    try:
+        with open(log, "rb") as fh:
+            fh.seek(max(0, log.stat().st_size - _LOG_TAIL))
+            return fh.read().decode(errors="replace").splitlines()
+    except OSError:
+        return []
+
+
+def run_status(run: RunSpec, out: Path) -> RunStatus:
+    """Where ``run`` stands in the results folder ``out``; reads files only, changes nothing."""
+    if run.summary_path(out).exists():
+        summary = json.loads(run.summary_path(out).read_text())
+        return RunStatus(run, "done", int(summary.get("total_timesteps", run.total_timesteps)), summary)
+    lock, lines = run.lock_path(out), _log_tail(run.log_path(out))
+    checkpoint = checkpoint_steps(run, out)
+    if lock.exists() and _lock_holder_alive(lock):
+        logged = [int(m.group(1)) for line in lines if (m := _PROGRESS.search(line))]
+        steps = max([*logged[-1:], checkpoint or 0])
+        try:
+            host, pid = lock.read_text().split()
+            holder = f"pid {pid} on {host}"
+        except (OSError, ValueError):  # gone meanwhile, or just being written
+            holder = ""
+        return RunStatus(run, "running", steps, detail=holder)
+    if lock.exists() or lines or checkpoint is not None:
+        last = next((line.strip() for line in reversed(lines) if line.strip()), "")
+        return RunStatus(run, "stopped", checkpoint or 0, detail=last)
+    return RunStatus(run, "pending", 0)
+
+
+def sweep_status(config: SweepConfig, out: str | Path) -> list[RunStatus]:
+    """Where every run of a sweep stands in its results folder (validated as :func:`run_sweep`
+    does; nothing is written, so it may be called while the sweep runs)."""
+    return [run_status(run, Path(out)) for run in validate(config)]
+
+
+def remaining_seconds(statuses: Sequence[RunStatus]) -> tuple[float, list[RunStatus]]:
+    """Training time the unfinished runs still need, at the pace of the finished ones.
+
+    A run's pace is the median over the finished runs of its (algo, env) pair of wall time per
+    env step; its remaining time is that pace times the steps it has left. It is one process's
+    time, at whatever else ran beside the finished runs when they ran.
+
+    Returns:
+        ``(seconds, unestimated)``: the sum over the estimated runs, and the unfinished runs whose
+        pair has no finished run to take a pace from.
+    """
+    paces: dict[tuple[str, str], list[float]] = {}
+    for st in statuses:
+        if st.state == "done" and st.summary and st.steps > 0 and st.summary.get("wall_time_s"):
+            pace = float(st.summary["wall_time_s"]) / st.steps
+            paces.setdefault((st.run.algo, st.run.env), []).append(pace)
+    seconds, unestimated = 0.0, []
+    for st in statuses:
+        if st.state == "done" or st.run.total_timesteps == 0:
+            continue
+        pair = paces.get((st.run.algo, st.run.env))
+        if pair is None:
+            unestimated.append(st)
+        else:
+            seconds += statistics.median(pair) * max(0, st.run.total_timesteps - st.steps)
+    return seconds, unestimated
+
+
 def run_local(runs: Sequence[RunSpec], out: Path, jobs: int = 2,
               report: Callable[[RunSpec, int], None] | None = None,
               tensorboard_log: Path | None = None) -> dict[str, int]:
@@ -511,5 +615,6 @@ def run_sweep(config: SweepConfig, out: str | Path, backend: str = "local", jobs
     return run_local(todo, folder, jobs, report, tb)
 
 
-__all__ = ["BACKENDS", "BUSY", "RECORD", "RunSpec", "SweepConfig", "SweepError", "acquire_lock", "pending",
-           "prepare_folder", "run_local", "run_ray", "run_sweep", "validate"]
+__all__ = ["BACKENDS", "BUSY", "RECORD", "STATES", "RunSpec", "RunStatus", "SweepConfig", "SweepError",
+           "acquire_lock", "checkpoint_steps", "pending", "prepare_folder", "remaining_seconds", "run_local",
+           "run_ray", "run_status", "run_sweep", "sweep_status", "validate"]
