@@ -412,8 +412,9 @@ class RunStatus:
     """The run."""
     state: str
     """One of :data:`STATES`: ``done`` (its summary exists), ``running`` (a live process holds its
-    lock), ``stopped`` (started, ended without a summary: killed, or failed -- ``detail`` has its
-    log's last line), ``pending`` (never started)."""
+    lock; a lock of another host counts as live, as it does for the sweeps), ``stopped`` (started,
+    ended without a summary: killed, or failed -- ``detail`` has its log's last line), ``pending``
+    (never started)."""
     steps: int
     """Env steps reached: the budget when done; the log's latest progress line or the checkpoint's
     step when running; the step a rerun resumes from (its checkpoint's, else 0) when stopped."""

@@ -29,8 +29,10 @@ mbrl/PendulumSwingUp-v0:
   # of the horizon's length, 6 s, inside the env's 10 s episodes: 600 steps are 1 random and 4
   # optimised trials instead of 1 and 2. Probes on seed 0 (results/pilco/README.md, History): with
   # H = 80 (4 s) and 80-step trials the policy swung up by 4 s and fell at the horizon's end
-  # (-1180 at 480 steps); H = 120 holds the pendulum up for longer. These settings, 3 seeds: the
-  # 0.9 score at 400, 600 and 400 steps (seed 1 through a restart).
+  # (-1180 at 480 steps); H = 120 holds the pendulum up for longer. These settings, 3 seeds, with
+  # the code of 2026-12-18: the 0.9 score at 400, 600 and 400 steps (seed 1 through a restart).
+  # Since commit f87721c (the batched start mixture) the same settings reach it in 1 of 5 seeds
+  # (results/pilco/README.md, History of 2026-12-25); its cause is not found yet.
   horizon: 120
   trial_steps: 120
   controller: rbf
