@@ -32,7 +32,8 @@ mbrl/PendulumSwingUp-v0:
   # (-1180 at 480 steps); H = 120 holds the pendulum up for longer. These settings, 3 seeds, with
   # the code of 2026-12-18: the 0.9 score at 400, 600 and 400 steps (seed 1 through a restart).
   # Since commit f87721c (the batched start mixture) the same settings reach it in 1 of 5 seeds
-  # (results/pilco/README.md, History of 2026-12-25); its cause is not found yet.
+  # (results/pilco/README.md, History of 2026-12-25). Its moment functions agree with the old ones
+  # to rounding, so the search's sensitivity to rounding is the likeliest cause (not proven).
   horizon: 120
   trial_steps: 120
   controller: rbf
