@@ -183,10 +183,11 @@ def speedups(summaries: Sequence[Mapping[str, Any]], thresholds: Mapping[str, fl
     the best model-free agent of the same env (median steps over seeds each; None where either
     never reached it, or the env has no threshold or no model-free run)."""
     grouped = group(summaries)
+    free = _model_free_steps(grouped, thresholds)
     out: dict[tuple[str, str], float | None] = {}
     for (algo, env), runs in grouped.items():
         thr = thresholds.get(env)
-        best = min((steps for steps, _ in _model_free_steps(grouped, env, thr)), default=np.inf)
+        best = min((steps for steps, _ in free.get(env, [])), default=np.inf)
         mine = steps_to_threshold(runs, thr) if thr is not None else np.inf
         reached = np.isfinite(best) and np.isfinite(mine) and mine > 0  # 0: an agent that does not learn
         out[(algo, env)] = float(best / mine) if reached else None
@@ -203,26 +204,28 @@ def speedup_lower_bounds(summaries: Sequence[Mapping[str, Any]], thresholds: Map
     factor, without a threshold or without model-free runs are absent.
     """
     grouped = group(summaries)
+    free = _model_free_steps(grouped, thresholds)
     out: dict[tuple[str, str], float] = {}
     for (algo, env), runs in grouped.items():
-        thr = thresholds.get(env)
-        free = _model_free_steps(grouped, env, thr)
-        if thr is None or not free or any(np.isfinite(steps) for steps, _ in free):
+        thr, others = thresholds.get(env), free.get(env, [])
+        if thr is None or not others or any(np.isfinite(steps) for steps, _ in others):
             continue
         mine = steps_to_threshold(runs, thr)
         if np.isfinite(mine) and mine > 0:
-            out[(algo, env)] = min(budget for _, budget in free) / mine
+            out[(algo, env)] = min(budget for _, budget in others) / mine
     return out
 
 
-def _model_free_steps(grouped: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]], env: str,
-                      threshold: float | None) -> list[tuple[float, int]]:
-    """``(median steps to the threshold, largest budget)`` of each model-free agent on ``env``
-    (none without a threshold)."""
-    if threshold is None:
-        return []
-    return [(steps_to_threshold(r, threshold), max(int(x["total_timesteps"]) for x in r))
-            for (a, e), r in grouped.items() if e == env and a in MODEL_FREE]
+def _model_free_steps(grouped: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]],
+                      thresholds: Mapping[str, float]) -> dict[str, list[tuple[float, int]]]:
+    """Per env with a threshold: ``(median steps to it, largest budget)`` of each model-free agent
+    there, each computed once."""
+    out: dict[str, list[tuple[float, int]]] = {}
+    for (algo, env), runs in grouped.items():
+        if algo in MODEL_FREE and env in thresholds:
+            out.setdefault(env, []).append((steps_to_threshold(runs, thresholds[env]),
+                                            max(int(x["total_timesteps"]) for x in runs)))
+    return out
 
 
 def markdown_table(
